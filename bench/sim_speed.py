@@ -59,7 +59,7 @@ def rotorpy_rtf(rate_hz: int, t_final: float) -> float | None:
 def minimal_loop(duration_s: float) -> float:
     """The thesis's plant (eq. 3.5, table 3.1) by RK4 at 1 kHz under a float PID cascade
     flying to (1, 1, −2): the least a Python SIL of this kind can cost per step."""
-    m, g, ixx, iyy, izz, l, kt, kd = (
+    m, g, ixx, iyy, izz, arm, kt, kd = (
         0.1913,
         9.81,
         4.190758e-4,
@@ -77,7 +77,7 @@ def minimal_loop(duration_s: float) -> float:
                                             math.sin(th), math.cos(psi), math.sin(psi))  # fmt: skip
         ux = cphi * sth * cpsi + sphi * spsi
         uy = cphi * sth * spsi - sphi * cpsi
-        return (dphi, dth * dpsi * a1 + l / ixx * u2, dth, dphi * dpsi * a3 + l / iyy * u3,
+        return (dphi, dth * dpsi * a1 + arm / ixx * u2, dth, dphi * dpsi * a3 + arm / iyy * u3,
                 dpsi, dphi * dth * a5 + u4 / izz, vx, -ux * u1 / m - 0.5 * vx, vy,
                 -uy * u1 / m - 0.5 * vy, vz, g - cphi * cth * u1 / m)  # fmt: skip
 

@@ -2,6 +2,8 @@
 
 Subcommands:
   sil      fly a scenario in software-in-the-loop (the default job: sil demo)
+  sweep    sweep cor: the wall scenario over approach speeds, in parallel (CoR, CSV, plot)
+  fit      fit contact: the contact damping (and K, n) by least squares to a measured CoR
   decode   decode a raw UBX / NMEA / MSP byte capture, one line (or JSON object) per message
   vectors  write golden vectors of the fixed-point flight logic for a C port
   record   run the sensor drivers against the virtual chips over a scripted flight, to a cqlog
@@ -100,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument("--out", metavar="DIR", help="write series.csv, metrics.json, contacts.json")
     sil.add_argument("--json", action="store_true", help="print one JSON object of the metrics")
     sil.set_defaults(func=cmd_sil)
+
+    _add_sweep(sub)
+    _add_fit(sub)
 
     decode = sub.add_parser(
         "decode",
@@ -205,6 +210,292 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 SCENARIO_NAMES = ("demo", "hover", "square", "wall", "freefall")
+VARIANT_NAMES = ("equations", "thesis_listing")
+
+
+def _speeds(text: str) -> list[float]:
+    from sim_bridge.sweep import parse_speeds
+
+    try:
+        return parse_speeds(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _names(choices: Sequence[str], what: str):
+    """An argparse type: a comma-separated list of names from ``choices``."""
+
+    def parse(text: str) -> list[str]:
+        names = [n.strip() for n in text.split(",")]
+        for name in names:
+            if name not in choices:
+                raise argparse.ArgumentTypeError(
+                    f"unknown {what} {name!r}; choose from {', '.join(choices)}"
+                )
+        if len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(f"{what} {text!r}: a name appears twice")
+        return names
+
+    return parse
+
+
+def _contact_sets() -> tuple[str, ...]:
+    from sim_bridge.contact import CONTACT_SETS
+
+    return tuple(CONTACT_SETS)
+
+
+def _cor_values(text: str) -> list[float]:
+    values = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part.strip()!r} is not a number") from None
+        if not 0.0 <= value <= 1.0:
+            raise argparse.ArgumentTypeError(f"CoR {part.strip()} is outside 0..1")
+        values.append(value)
+    return values
+
+
+def _fit_names(text: str) -> tuple[str, ...]:
+    from sim_bridge.fit import parse_fit
+
+    try:
+        return parse_fit(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _add_sweep(sub) -> None:
+    sweep = sub.add_parser(
+        "sweep",
+        help="sweep a scenario parameter in parallel (sweep cor: CoR against impact speed)",
+        description="Parameter sweeps of the SIL in parallel worker processes.",
+    )
+    what = sweep.add_subparsers(dest="quantity", metavar="QUANTITY", required=True)
+    cor = what.add_parser(
+        "cor",
+        help="coefficient of restitution against impact speed (thesis fig. 4.12, 4.20)",
+        description=(
+            "Fly the wall scenario at every speed (and for every contact set and variant "
+            "given) in parallel worker processes, print the impact metrics per run, write "
+            "them as CSV (--csv) and plot the CoR against the measured impact speed with "
+            "the thesis band 0.5-0.6 and the experimental 0.556. The results do not depend "
+            "on the number of workers. A progress bar goes to stderr."
+        ),
+    )
+    cor.add_argument(
+        "--speeds", type=_speeds, default="0.5:5:0.5", metavar="START:STOP:STEP",
+        help="approach speeds in m/s: START:STOP:STEP (STOP included) or V1,V2,... "
+        "(default 0.5:5:0.5)",
+    )  # fmt: skip
+    cor.add_argument(
+        "--workers", type=_positive_int, metavar="N",
+        help="worker processes (default: one per core)",
+    )  # fmt: skip
+    cor.add_argument(
+        "--contact-set", type=_names(_contact_sets(), "contact set"), default=["calibrated"],
+        metavar="NAME[,NAME]",
+        help=f"contact parameter set(s): {', '.join(_contact_sets())} (default calibrated)",
+    )  # fmt: skip
+    cor.add_argument(
+        "--contact-variant", type=_names(VARIANT_NAMES, "contact variant"),
+        default=["equations"], metavar="NAME[,NAME]",
+        help="contact model variant(s): equations (default), thesis_listing",
+    )  # fmt: skip
+    cor.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
+    cor.add_argument(
+        "--sensors", choices=("truth", "noisy"), default="noisy",
+        help="exact plant values, or the noise and delay of thesis table 4.1 (default)",
+    )  # fmt: skip
+    cor.add_argument(
+        "--set", action="append", default=[], metavar="NAME=VALUE", type=_assignment,
+        help="override a parameter (as for sil); repeatable",
+    )  # fmt: skip
+    cor.add_argument("--csv", metavar="FILE", help="write the rows as CSV")
+    cor.add_argument("--plot", metavar="FILE.png", help="plot file (default sweep-cor.png)")
+    cor.add_argument("--no-plot", action="store_true", help="write no plot")
+    cor.add_argument("--quiet", action="store_true", help="no progress bar")
+    cor.set_defaults(func=cmd_sweep_cor)
+
+
+def _add_fit(sub) -> None:
+    fit = sub.add_parser(
+        "fit",
+        help="identify model parameters from measurements (fit contact: D, K, n from a CoR)",
+        description="Identify model parameters from measurements.",
+    )
+    what = fit.add_subparsers(dest="model", metavar="MODEL", required=True)
+    contact = what.add_parser(
+        "contact",
+        help="fit the contact damping D (optionally K, n) to a measured CoR",
+        description=(
+            "Identify the contact parameters by least squares (scipy.optimize.least_squares "
+            "with bounds): fly the wall scenario at each speed with the controller active and "
+            "fit D (optionally K and n) so that the model's CoR matches the measured one. "
+            "Prints the fitted values with a σ from the Jacobian at the optimum, the residual "
+            "per speed, and with --write stores them as the calibrated contact set. One line "
+            "per evaluation goes to stderr."
+        ),
+    )
+    contact.add_argument(
+        "--cor", type=_cor_values, required=True, metavar="COR[,COR...]",
+        help="measured CoR: one value for every speed (MiniCoRe: 0.556) or one per speed",
+    )  # fmt: skip
+    contact.add_argument(
+        "--speeds", type=_speeds, default="2:5:0.5", metavar="START:STOP:STEP",
+        help="approach speeds in m/s, START:STOP:STEP or V1,V2,... (default 2:5:0.5)",
+    )  # fmt: skip
+    contact.add_argument(
+        "--fit", type=_fit_names, default=("D",), metavar="D|D,K|D,K,n",
+        help="parameters to fit (default D); the others come from --contact-set",
+    )  # fmt: skip
+    contact.add_argument(
+        "--contact-set", choices=_contact_sets(), default="thesis", metavar="NAME",
+        help="the set giving the fixed parameters and the start values (default thesis)",
+    )  # fmt: skip
+    contact.add_argument(
+        "--contact-variant", choices=VARIANT_NAMES, default="equations",
+        help="contact model variant (default equations)",
+    )  # fmt: skip
+    contact.add_argument(
+        "--sensors", choices=("truth", "noisy"), default="noisy",
+        help="sensors of the runs (default noisy, with a fixed --seed)",
+    )  # fmt: skip
+    contact.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
+    contact.add_argument(
+        "--workers", type=_positive_int, metavar="N",
+        help="worker processes (default: one per core)",
+    )  # fmt: skip
+    contact.add_argument(
+        "--write", nargs="?", const="", metavar="FILE",
+        help="store the result as the calibrated set (the package's contact_calibrated.json, "
+        "or FILE)",
+    )  # fmt: skip
+    contact.add_argument("--json", action="store_true", help="print the fit record as JSON")
+    contact.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    contact.set_defaults(func=cmd_fit_contact, parser=contact)
+
+
+def cmd_sweep_cor(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim_bridge.sweep import sweep_cor, write_csv
+
+    try:
+        rows = sweep_cor(
+            args.speeds,
+            contact_sets=args.contact_set,
+            contact_variants=args.contact_variant,
+            seed=args.seed,
+            sensors=args.sensors,
+            overrides=dict(args.set),
+            workers=args.workers,
+            progress=not args.quiet,
+        )
+    except ValueError as exc:
+        raise JobError(str(exc)) from None
+    written = []
+    try:
+        if args.csv:
+            write_csv(rows, Path(args.csv))
+            written.append(args.csv)
+        if not args.no_plot:
+            from sim_bridge.plots import plot_cor_sweep
+
+            plot_rows = [r for r in rows if r["error"] is None]
+            title = "CoR against impact speed: wall scenario"
+            if len({r["label"] for r in rows}) == 1:
+                title += f" ({rows[0]['contact_set']} set, {rows[0]['contact_variant']})"
+            written.append(plot_cor_sweep(plot_rows, Path(args.plot or "sweep-cor.png"), title))
+    except OSError as exc:
+        raise JobError(f"cannot write: {exc}") from None
+    labels = list(dict.fromkeys(r["label"] for r in rows))
+    for label in labels:
+        if len(labels) > 1:
+            print(f"{label}:")
+        print("  speed_mps  impact_mps  cor     start_x_m  duration_s  peak_n  pitch_deg  kept")
+        for r in rows:
+            if r["label"] != label:
+                continue
+            if r["error"] is not None:
+                print(f"  {r['speed_mps']:<9g}  failed: {r['error']}")
+                continue
+            cells = (
+                (r["impact_speed_mps"], ".3f", 10),
+                (r["cor"], ".4f", 6),
+                (r["contact_start_x_m"], ".4f", 9),
+                (r["impact_duration_s"], ".3f", 10),
+                (r["peak_contact_force_n"], ".1f", 6),
+                (r["approach_pitch_deg"], ".1f", 9),
+                (r["control_kept"], "", 0),
+            )
+            text = "  ".join(f"{_fmt(v, spec):<{w}}" for v, spec, w in cells)
+            print(f"  {r['speed_mps']:<9g}  {text}".rstrip())
+            if r["contacts"] == 0:
+                print("             no wall contact: the drone never reached the wall")
+            if r["note"]:
+                print(f"             note: {r['note']}")
+    for path in written:
+        print(f"wrote {path}")
+    failed = [r for r in rows if r["error"] is not None]
+    if failed:
+        raise JobError(
+            f"{len(failed)} of {len(rows)} runs failed: "
+            + "; ".join(
+                f"{r['speed_mps']:g} m/s"
+                + (f" ({r['label']})" if r["label"] else "")
+                + f": {r['error']}"
+                for r in failed
+            )
+        )
+    return 0
+
+
+def _fmt(value: object, spec: str) -> str:
+    if value is None:
+        return "-"
+    return format(value, spec) if spec else str(value)
+
+
+def cmd_fit_contact(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sim_bridge.fit import FitError, format_report, stderr_log, write_calibrated
+    from sim_bridge.fit import fit_contact as run_fit
+
+    cor = args.cor[0] if len(args.cor) == 1 else args.cor
+    if len(args.cor) not in (1, len(args.speeds)):
+        args.parser.error(f"--cor: {len(args.cor)} values for {len(args.speeds)} speeds")
+    try:
+        result = run_fit(
+            cor,
+            args.speeds,
+            fit=args.fit,
+            base_set=args.contact_set,
+            variant=args.contact_variant,
+            sensors=args.sensors,
+            seed=args.seed,
+            workers=args.workers,
+            log=None if args.quiet else stderr_log,
+        )
+    except FitError as exc:
+        raise JobError(str(exc)) from None
+    command = " ".join([PROG, *sys.argv[1:]]) if sys.argv[1:2] == ["fit"] else ""
+    path = None
+    if args.write is not None:
+        try:
+            path = write_calibrated(result, Path(args.write) if args.write else None, command)
+        except OSError as exc:
+            raise JobError(f"cannot write the calibrated set: {exc}") from None
+    if args.json:
+        print(json.dumps(result.to_json(command), separators=(",", ":")))
+    else:
+        print("\n".join(format_report(result)))
+        if path is not None:
+            print(f"wrote {path} (the calibrated contact set)")
+    return 0
 
 
 def _assignment(text: str) -> tuple[str, object]:
@@ -237,7 +528,12 @@ def cmd_sil(args: argparse.Namespace) -> int:
     )
     try:
         result = run(config)
-    except ValueError as exc:
+    except (ArithmeticError, ValueError) as exc:
+        if isinstance(exc, ArithmeticError) or str(exc) == "math domain error":
+            raise JobError(
+                f"the simulation diverged ({type(exc).__name__}: {exc}): the plant's state "
+                "ran away, typically after the drone lost control and tumbled"
+            ) from None
         raise JobError(str(exc)) from None
     written = []
     try:

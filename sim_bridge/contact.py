@@ -119,10 +119,15 @@ geometry and always comes from the model's parameters. The ground always uses th
 Parameter sets
 --------------
 :data:`CONTACT_SETS` ``"thesis"``: table 4.6 as printed (K = 1.8e4, D = 8, n = 2, μd = 0.3).
-``"calibrated"``: a placeholder, D = 3 with the rest of table 4.6, taken from the issue's
-one-degree-of-freedom check of eq. 3.22 (two bumpers, 0.1913 kg, no pull: CoR 0.49–0.59 over
-2–5 m/s); ``corequad-sim fit contact`` replaces it with the least-squares fit to the
-experimental CoR 0.556.
+``"calibrated"``: the least-squares fit of D to the experimental CoR 0.556 over 2–5 m/s
+(``corequad-sim fit contact --cor 0.556 --speeds 2:5:0.5 --write``: the wall scenario with
+the controller active, noisy sensors, the ``"equations"`` variant; K, n and μd of table 4.6),
+read at import from :data:`CALIBRATED_FILE`, which also holds the fit's σ, residuals and
+provenance (docs/results.md). It is the default set of the SIL because table 4.6's D = 8 in
+the equations gives a CoR of only about 0.1–0.14 in that scenario (0.2–0.27 in the
+one-degree-of-freedom check of eq. 3.22), far below the thesis's 0.5–0.6. If the file is
+missing, :data:`PLACEHOLDER_CALIBRATED` (D = 3, from that check: CoR 0.49–0.59 over
+2–5 m/s) stands in, with a warning.
 
 Broad phase and cost
 --------------------
@@ -138,15 +143,20 @@ four resting on the ground about 5 µs, within reach but not touching about 3 µ
 
 from __future__ import annotations
 
+import json
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 from typing import NamedTuple
 
 __all__ = [
     "BUMPERS_BODY",
+    "CALIBRATED_FILE",
     "CONTACT_SETS",
     "GROUND_PARAMS",
+    "PLACEHOLDER_CALIBRATED",
     "VARIANTS",
     "Box",
     "BumperContact",
@@ -154,6 +164,7 @@ __all__ = [
     "ContactParams",
     "Ground",
     "Plane",
+    "load_contact_set",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -211,12 +222,42 @@ class ContactParams:
         return replace(self, **changes)
 
 
-#: Named parameter sets. "thesis": table 4.6 as printed. "calibrated": placeholder (D = 3 from
-#: the issue's one-degree-of-freedom check) until ``corequad-sim fit contact`` writes the fit
-#: to the experimental CoR 0.556.
+#: Where ``corequad-sim fit contact --write`` stores the ``calibrated`` set: a JSON file
+#: shipped in this package, with the fit's provenance (date, command, residuals, σ).
+CALIBRATED_FILE = Path(__file__).with_name("contact_calibrated.json")
+
+#: The stand-in for a missing ``CALIBRATED_FILE``: D = 3 with the rest of table 4.6, from the
+#: issue's one-degree-of-freedom check of eq. 3.22.
+PLACEHOLDER_CALIBRATED = ContactParams(K=1.8e4, D=3.0, n=2.0, mu_d=0.3)
+
+
+def load_contact_set(path: str | Path) -> ContactParams:
+    """The parameter set stored in a fit record (``{"params": {...}, ...}``); ValueError
+    naming the file if it is not one."""
+    try:
+        record = json.loads(Path(path).read_text())
+        return ContactParams(**record["params"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"contact parameter file {path}: not a parameter record ({exc})") from None
+
+
+def _calibrated() -> ContactParams:
+    try:
+        return load_contact_set(CALIBRATED_FILE)
+    except FileNotFoundError:
+        warnings.warn(
+            f"{CALIBRATED_FILE.name} is missing: the calibrated contact set falls back to the "
+            "placeholder D = 3",
+            stacklevel=2,
+        )
+        return PLACEHOLDER_CALIBRATED
+
+
+#: Named parameter sets. "thesis": table 4.6 as printed. "calibrated": the least-squares fit
+#: to the experimental CoR 0.556 (``corequad-sim fit contact``), read from ``CALIBRATED_FILE``.
 CONTACT_SETS: dict[str, ContactParams] = {
     "thesis": ContactParams(K=1.8e4, D=8.0, n=2.0, mu_d=0.3),
-    "calibrated": ContactParams(K=1.8e4, D=3.0, n=2.0, mu_d=0.3),
+    "calibrated": _calibrated(),
 }
 
 #: The ground's own force law (the thesis had none; chosen here). Hertzian exponent 1.5 for a

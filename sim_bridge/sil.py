@@ -46,6 +46,7 @@ __all__ = ["SERIES", "ContactEvent", "SilConfig", "SilResult", "run"]
 TICK_US = 1000
 RECORD_EVERY = 10  # ticks: the time series is 100 Hz
 KEPT_WINDOW_S = 5.0
+TUMBLE_PITCH_RAD = math.radians(80.0)
 _ZERO3 = (0.0, 0.0, 0.0)
 SERIES = (
     "t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw",
@@ -177,6 +178,7 @@ def run(config: SilConfig) -> SilResult:
     watch_contacts = plant.contact is not None
     force = _ZERO3
     motors_cut = False
+    crashed_at: float | None = None
     last_mode = None
     q16 = 1.0 / 65536
     m = fw.sensors
@@ -200,7 +202,16 @@ def run(config: SilConfig) -> SilResult:
         pwm = fc.update(cmd, (est.roll, est.pitch, est.yaw), (m.p, m.q, m.r))
         if motors_cut:
             pwm = (0.0, 0.0, 0.0, 0.0)
-        plant.step(pwm, TICK_US * 1e-6)
+        try:
+            plant.step(pwm, TICK_US * 1e-6)
+        except (ArithmeticError, ValueError):  # the state ran away (after a tumble)
+            crashed_at = t
+            break
+        if abs(plant.x[2]) > TUMBLE_PITCH_RAD:
+            # The drone tumbles: past ±90° of pitch the thesis's Euler-angle model is
+            # singular. Control is lost; the flight ends here.
+            crashed_at = t
+            break
         # Contact is judged on the state after the step; the cheap flag of the next tick's
         # read-out is that state's, so the full contact state is only built while touching.
         if watch_contacts:
@@ -237,10 +248,17 @@ def run(config: SilConfig) -> SilResult:
                 rec[name].append(value)
     wall_time = time.perf_counter() - wall_start
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
-    sim_time = ticks * TICK_US * 1e-6
+    sim_time = (ticks if crashed_at is None else k + 1) * TICK_US * 1e-6
+    if crashed_at is not None and in_contact:
+        contacts[-1].t_end_s = crashed_at
     metrics: dict[str, Any] = {}
     for kind in scenario.metrics:
         metrics.update(METRICS[kind](series, contacts, scenario, plant.params))
+    metrics["crashed"] = crashed_at is not None
+    if crashed_at is not None:
+        metrics["crash_time_s"] = round(crashed_at, 3)
+        if metrics.get("control_kept") is None and contacts:
+            metrics["control_kept"] = False
     metrics["sim_time_s"] = round(sim_time, 3)
     metrics["wall_time_s"] = round(wall_time, 3)
     metrics["realtime_factor"] = round(sim_time / wall_time, 1) if wall_time > 0 else None

@@ -11,6 +11,14 @@ which order they finished: results are put back in job order. ``workers=1`` flie
 this process; more use a :mod:`multiprocessing` pool, one process per core by default.
 :func:`run_jobs` is the shared parallel map (the contact fit of :mod:`sim_bridge.fit` uses it
 too), :class:`Progress` the text progress bar on stderr.
+
+A run in which the drone tumbles after a lost impact can end with the plant's state
+diverging (its Euler-angle kinematics are singular at ±90° of pitch), and ``sil.run`` then
+returns nothing. :func:`run_wall` recovers such a run's impact from shorter flights of the
+same deterministic job: the first touch against a wall that exerts no force
+(:func:`contact_start_time`; nothing before it depends on the contact parameters), the
+impact from a flight ending just after it (:func:`impact_window_run`), and whether control
+was kept from one ending after the kept window. The row's ``note`` says so.
 """
 
 from __future__ import annotations
@@ -28,10 +36,15 @@ from typing import IO, Any, TypeVar
 
 __all__ = [
     "CSV_COLUMNS",
+    "GHOST_WALL",
+    "IMPACT_WINDOWS_S",
     "MAX_SPEEDS",
     "Progress",
     "WallJob",
+    "check_job",
+    "contact_start_time",
     "default_workers",
+    "impact_window_run",
     "parse_speeds",
     "run_jobs",
     "run_wall",
@@ -116,27 +129,60 @@ class WallJob:
 
 
 def run_wall(job: WallJob) -> dict[str, Any]:
-    """Fly one wall run; its sweep row (the CSV columns plus ``contact_end_s``,
-    ``approach_pitch_deg``, ``contacts`` and the job's set, variant and label)."""
+    """Fly one wall run; its sweep row: the CSV columns plus ``approach_pitch_deg``,
+    ``contacts``, ``contact_start_s`` and ``contact_end_s`` (the first contact's ticks),
+    the job's set, variant and label, ``error`` (None, or why no metrics could be had) and
+    ``note``.
+
+    A run whose plant state diverges (``math domain error``: the Euler-angle kinematics are
+    singular at ±90° of pitch, which a drone tumbling after a lost impact reaches) loses its
+    whole result. The impact is then recovered from shorter runs of the same job (see
+    :func:`_recover`): the flight up to the divergence is the same, being deterministic.
+    ``note`` says so; ``error`` stays None when the impact metrics were recovered.
+    """
+    row: dict[str, Any] = {
+        "speed_mps": job.speed,
+        "contact_set": job.contact_set,
+        "contact_variant": job.contact_variant,
+        "label": job.label,
+        "error": None,
+        "note": None,
+    }
+    row.update(dict.fromkeys(_METRIC_KEYS))
+    try:
+        result = _fly(job)
+    except (ArithmeticError, ValueError) as exc:
+        # the configuration was checked before (check_job): this is the flight failing
+        return _recover(job, row, f"{type(exc).__name__}: {exc}")
+    row.update(_impact_row(result))
+    return row
+
+
+def _fly(job: WallJob, duration_s: float | None = None, ghost: bool = False):
     from sim_bridge.sil import SilConfig, run
 
-    result = run(
+    overrides = dict(job.overrides)
+    if ghost:
+        overrides.update(GHOST_WALL)
+    return run(
         SilConfig(
             scenario="wall",
             seed=job.seed,
-            duration_s=job.duration_s,
+            duration_s=job.duration_s if duration_s is None else duration_s,
             sensors=job.sensors,
             speed=job.speed,
             noise_scale=job.noise_scale,
-            overrides=dict(job.overrides),
+            overrides=overrides,
             contact_set=job.contact_set,
             contact_variant=job.contact_variant,
         )
     )
+
+
+def _impact_row(result) -> dict[str, Any]:
     m = result.metrics
     first = result.contacts[0] if result.contacts else None
     return {
-        "speed_mps": job.speed,
         "cor": m["cor"],
         "contact_start_x_m": m["contact_start_x_m"],
         "impact_duration_s": m["impact_duration_s"],
@@ -145,11 +191,123 @@ def run_wall(job: WallJob) -> dict[str, Any]:
         "impact_speed_mps": m["impact_speed_mps"],
         "approach_pitch_deg": m["approach_pitch_deg"],
         "contacts": m["contacts"],
+        "contact_start_s": None if first is None else first.t_start_s,
         "contact_end_s": None if first is None else first.t_end_s,
+    }
+
+
+#: Contact parameters of a wall that exerts no force: the drone flies through it, so the
+#: run cannot crash on it, and it sees the first touch at the same tick as with any real
+#: parameters (nothing before the first touch depends on them).
+GHOST_WALL = {"contact.K": 0.0, "contact.D": 0.0, "contact.mu_d": 0.0}
+#: How long after the first touch the impact runs of :func:`impact_window_run` end.
+IMPACT_WINDOWS_S = (0.3, 1.0)
+
+
+def contact_start_time(job: WallJob) -> float | None:
+    """When the drone of ``job`` first touches the wall (s), from a flight against a
+    :data:`GHOST_WALL`; None if it never does (or that flight diverges)."""
+    try:
+        result = _fly(job, ghost=True)
+    except (ArithmeticError, ValueError):
+        return None
+    return result.contacts[0].t_start_s if result.contacts else None
+
+
+def impact_window_run(job: WallJob, t_start: float) -> dict[str, Any]:
+    """The first impact of ``job`` from runs that end shortly after the first touch at
+    ``t_start`` (:data:`IMPACT_WINDOWS_S`; the longer one only while the contact has not
+    ended in the shorter): the same CoR, speeds and forces as the full run, without what
+    follows. ``control_kept`` is None (the window is too short to judge); ``error`` is set
+    if the runs diverge; a contact that has not ended within the last window (no rebound)
+    leaves ``cor`` None, with a ``note``."""
+    row: dict[str, Any] = {
+        "speed_mps": job.speed,
         "contact_set": job.contact_set,
         "contact_variant": job.contact_variant,
         "label": job.label,
+        "error": None,
+        "note": None,
     }
+    row.update(dict.fromkeys(_METRIC_KEYS))
+    for window in IMPACT_WINDOWS_S:
+        try:
+            result = _fly(job, duration_s=t_start + window)
+        except (ArithmeticError, ValueError) as exc:
+            row["error"] = f"{type(exc).__name__}: {exc} within {window:g} s of the first touch"
+            return row
+        row.update(_impact_row(result))
+        row["control_kept"] = None
+        if row["contact_end_s"] is not None:
+            return row
+    row["note"] = f"no rebound: the first contact had not ended {window:g} s after it began"
+    return row
+
+
+def _recover(job: WallJob, row: dict[str, Any], error: str) -> dict[str, Any]:
+    """The impact metrics of a run that diverged: where the first touch is (a ghost wall),
+    the impact from a run ending shortly after it, and whether control was kept from a run
+    ending ``KEPT_WINDOW_S`` after the contact (if that one diverges too, control was lost:
+    the divergence needs ±90° of pitch, beyond the 30° that count as lost)."""
+    from sim_bridge.sil import KEPT_WINDOW_S
+
+    t_start = contact_start_time(job)
+    if t_start is None:
+        row["error"] = f"{error} (before any wall contact)"
+        return row
+    impact = impact_window_run(job, t_start)
+    if impact["error"] is not None:
+        row["error"] = f"{error}; recovery: {impact['error']}"
+        return row
+    row.update({k: impact[k] for k in _METRIC_KEYS})
+    if impact["contact_end_s"] is None:
+        row["note"] = f"the full run diverged ({error}); {impact['note']}"
+        return row
+    t_kept = impact["contact_end_s"] + KEPT_WINDOW_S + 0.05
+    try:
+        kept = _fly(job, duration_s=t_kept).metrics["control_kept"]
+        when = f"after the kept window (past t = {t_kept:.2f} s)"
+    except (ArithmeticError, ValueError):
+        kept = False
+        when = f"within {KEPT_WINDOW_S:g} s of the impact"
+    row["control_kept"] = kept
+    row["note"] = f"the full run diverged ({error}) {when}; impact metrics from runs ending earlier"
+    return row
+
+
+_METRIC_KEYS = (
+    "cor",
+    "contact_start_x_m",
+    "impact_duration_s",
+    "peak_contact_force_n",
+    "control_kept",
+    "impact_speed_mps",
+    "approach_pitch_deg",
+    "contacts",
+    "contact_start_s",
+    "contact_end_s",
+)
+
+
+def check_job(job: WallJob) -> None:
+    """Raise ValueError for a job that cannot run (unknown set, variant, sensors,
+    parameter, a speed out of range), before it is sent to a worker."""
+    from sim_bridge.scenarios import build_scenario
+    from sim_bridge.sensing import make_sensors
+    from sim_bridge.sil import SilConfig, build_world
+    from sim_bridge.world import World
+
+    config = SilConfig(
+        scenario="wall",
+        speed=job.speed,
+        sensors=job.sensors,
+        noise_scale=job.noise_scale,
+        overrides=dict(job.overrides),
+        contact_set=job.contact_set,
+        contact_variant=job.contact_variant,
+    )
+    build_world(config, build_scenario("wall", speed=job.speed))
+    make_sensors(job.sensors, World(), job.seed, job.noise_scale)
 
 
 def default_workers() -> int:
@@ -311,6 +469,8 @@ def sweep_cor(
         for variant in contact_variants
         for v in speeds
     ]
+    for job in jobs:
+        check_job(job)
     bar = None
     if progress:
         stream = None if progress is True else progress

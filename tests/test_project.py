@@ -38,7 +38,8 @@ def test_readme_main_job_runs(tmp_path):
     env = {"PATH": f"{bin_dir}:/usr/bin:/bin"}
     result = subprocess.run(job, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert (tmp_path / "survey.cqlog").stat().st_size > 100_000
+    assert "tracking_error_m" in result.stdout and "cor" in result.stdout
+    assert (tmp_path / "sil-demo.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize("module", [sim_cli, gs_cli])
