@@ -138,26 +138,35 @@ def minimal_loop(duration_s: float) -> float:
     return duration_s / (time.perf_counter() - t0)
 
 
-def best(fn, repeat: int, *args):
-    values = []
+def alternating_best(jobs: dict[str, tuple], repeat: int) -> dict[str, float | None]:
+    """Each job's best figure over ``repeat`` rounds, the jobs interleaved round by round so
+    that a slow spell of the shared machine hits every job alike and the ratios hold."""
+    best: dict[str, float | None] = dict.fromkeys(jobs, 0.0)
     for _ in range(repeat):
-        gc.collect()
-        v = fn(*args)
-        if v is None:
-            return None
-        values.append(v)
-    return max(values)
+        for name, (fn, *args) in jobs.items():
+            if best[name] is None:
+                continue
+            gc.collect()
+            v = fn(*args)
+            best[name] = None if v is None else max(best[name], v)
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3, help="runs of each; the best is kept")
+    ap.add_argument("--repeat", type=int, default=3, help="rounds; the best of each is kept")
     args = ap.parse_args()
-    print(f"python {sys.version.split()[0]}, one core, best of {args.repeat}")
-    r_ours = best(ours, args.repeat, 125.0)
-    r_min = best(minimal_loop, args.repeat, 20.0)
-    r_rp100 = best(rotorpy_rtf, args.repeat, 100, 20.0)
-    r_rp1k = best(rotorpy_rtf, args.repeat, 1000, 4.0)
+    print(f"python {sys.version.split()[0]}, one core, best of {args.repeat} alternating rounds")
+    r = alternating_best(
+        {
+            "ours": (ours, 125.0),
+            "minimal": (minimal_loop, 20.0),
+            "rp100": (rotorpy_rtf, 100, 20.0),
+            "rp1k": (rotorpy_rtf, 1000, 4.0),
+        },
+        args.repeat,
+    )
+    r_ours, r_min, r_rp100, r_rp1k = r["ours"], r["minimal"], r["rp100"], r["rp1k"]
     print(f"corequad sil square, 1 kHz, noisy sensors: {r_ours:6.1f}x real time "
           f"(target >= 30x: {'ok' if r_ours >= 30 else 'MISSED'})")  # fmt: skip
     print(

@@ -348,6 +348,7 @@ class ContactState(NamedTuple):
 
 
 _ZERO3 = (0.0, 0.0, 0.0)
+_NO_CONTACT = (_ZERO3, _ZERO3, _ZERO3, _ZERO3, (0.0,) * 8)  # forces, moments, penetrations
 _SLEEP_EPS = 1e-13  # largest state change of a tick (any unit) that counts as at rest
 
 
@@ -389,6 +390,8 @@ class Plant:
         self._commit = None if self._memoryless else commit
         self._details = getattr(contact, "contacts", None)
         self._current: tuple[Any, ...] | None = None  # cache of the read-outs at self.x
+        self._free_key: list[float] | None = None  # a state known to touch nothing
+        self._end_terms: tuple[float, ...] = ()  # _u_terms of the motor state _free_rk4 ended in
         self._asleep = False  # resting on the ground with nothing changing (see step)
         self._sleep_key: list[Any] = []
         self.steps = 0
@@ -510,6 +513,7 @@ class Plant:
                 return
             self._asleep = False
         self._current = None
+        self._free_key = None
         x0 = self.x
         if self._active:
             self._advance_contact(u, dt, self.substeps(dt, self._obstacle))
@@ -517,6 +521,7 @@ class Plant:
             x1, m1 = self._free_rk4(x0, self._m, u, dt)
             if not self._touching(x1):
                 self._accept_free(x1, m1, dt)
+                self._free_key = list(x1)
             else:
                 self._enter_contact(u, dt)
         if self._active and (self._memoryless or not self._obstacle):
@@ -644,6 +649,7 @@ class Plant:
             Z + h * vz + q6 * (A[5] + B[5] + C[5]),
             vz + h6 * (A[5] + 2.0 * (B[5] + C[5]) + D[5]),
         ]
+        self._end_terms = s4  # the input terms at m_end, for the read-outs at x1
         return x1, m_end
 
     def _touching(self, x: Sequence[float]) -> bool:
@@ -882,6 +888,44 @@ class Plant:
             return acc, (fc, mc, fg, mg, pens)
         return acc
 
+    def _evaluate_free(self, s: tuple[float, ...], x: Sequence[float]):
+        """``_evaluate`` at a state where nothing touches (the same expressions, so the same
+        bits), with R's rows and the body rates from the same sines and cosines."""
+        ph, dph, th, dth, ps, dps, X, vx, Y, vy, Z, vz = x
+        a1, _, a3, _, a5, _, _, _, im, _, g = self._c
+        t, kphi, kth, kpsi, g2, g4 = s
+        p = self.params
+        sphi, cphi = math.sin(ph), math.cos(ph)
+        sth, cth = math.sin(th), math.cos(th)
+        spsi, cpsi = math.sin(ps), math.cos(ps)
+        r02 = cphi * sth * cpsi + sphi * spsi
+        r12 = cphi * sth * spsi - sphi * cpsi
+        r22 = cphi * cth
+        rot = (
+            (cth * cpsi, sphi * sth * cpsi - cphi * spsi, r02),
+            (cth * spsi, sphi * sth * spsi + cphi * cpsi, r12),
+            (-sth, sphi * cth, r22),
+        )
+        rates = (dph - sth * dps, cphi * dth + sphi * cth * dps, -sphi * dth + cphi * cth * dps)
+        fx, fy, fz = self.external_force_ned
+        mx, my, mz = self.external_moment_body
+        wx, wy, wz = self.wind_ned
+        if mx != 0.0 or my != 0.0 or mz != 0.0:
+            e, f, h = _euler_accel(mx / p.ixx, my / p.iyy, mz / p.izz, sphi, cphi, sth, cth)
+            kphi, kth, kpsi = kphi + e, kth + f, kpsi + h
+        drag = p.drag_n_per_mps
+        acc = (
+            a1 * dth * dps + g2 * dth + kphi,
+            a3 * dph * dps - g4 * dph + kth,
+            a5 * dph * dth + kpsi,
+            -t * r02 + (fx - drag * (vx - wx)) * im,
+            -t * r12 + (fy - drag * (vy - wy)) * im,
+            g - t * r22 + (fz - drag * (vz - wz)) * im,
+            False,
+            False,
+        )
+        return acc, rot, rates
+
     def _update_anchors(self, x: Sequence[float]) -> None:
         p = self.params
         X, Y, Z, vz = x[6], x[8], x[10], x[11]
@@ -922,9 +966,14 @@ class Plant:
         if cur is not None and cur[0] == self.x:
             return cur
         x = self.x
-        acc, info = self._evaluate(self._u_terms(self._m), x, details=True)
-        rot, rates = _rotation_and_rates(x)
-        cur = (list(x), acc, info, rot, rates)
+        if self._free_key == x:
+            # the step just checked that nothing touches here: no contact or ground terms
+            acc, rot, rates = self._evaluate_free(self._end_terms, x)
+            cur = (self._free_key, acc, _NO_CONTACT, rot, rates)
+        else:
+            acc, info = self._evaluate(self._u_terms(self._m), x, details=True)
+            rot, rates = _rotation_and_rates(x)
+            cur = (list(x), acc, info, rot, rates)
         self._current = cur
         return cur
 

@@ -306,7 +306,8 @@ def tracking_metrics(series, contacts, scenario, plant_params) -> dict[str, Any]
     derivative-on-error PID did not have, see docs/results.md)."""
     mission = series["mode"] == int(Mode.MISSION)
     if not mission.any():
-        return {"tracking_error_m": None, "tracking_error_max_m": None, "setpoint_error_m": None}
+        return {"tracking_error_m": None, "tracking_error_max_m": None, "setpoint_error_m": None,
+                "mission_time_s": 0.0, "mission_complete": False}  # fmt: skip
     t_start = series["t"][mission][0]
     sel = mission & _after(series, t_start + scenario.settle_s)
     pos = np.stack([series["x"][sel], series["y"][sel], series["z"][sel]], axis=1)
@@ -315,6 +316,10 @@ def tracking_metrics(series, contacts, scenario, plant_params) -> dict[str, Any]
     waypoints = next(args[0] for _, name, args in scenario.commands if name == "start_mission")
     path = np.asarray(MISSIONS[waypoints] if isinstance(waypoints, str) else waypoints, float)
     off_path = _distance_to_path(pos, path)
+    if not len(off_path):  # the run ended before the mission settled
+        return {"tracking_error_m": None, "tracking_error_max_m": None, "setpoint_error_m": None,
+                "mission_time_s": round(float(series["t"][mission][-1] - t_start), 2),
+                "mission_complete": False}  # fmt: skip
     return {
         "tracking_error_m": round(float(np.mean(off_path)), 4),
         "tracking_error_max_m": round(float(np.max(off_path)), 4),

@@ -57,6 +57,13 @@ def test_square_follows_the_thesis_path():
     assert s["z"][corner].max() > -2.3 and s["z"][corner].min() < -3.7  # the climb at (10, 10)
 
 
+def test_a_run_cut_short_before_the_mission_settles_reports_no_tracking_error():
+    for seconds in (5, 20):  # before the mission starts; after it starts, before it settles
+        m = run(SilConfig(scenario="square", sensors="truth", seed=1, duration_s=seconds)).metrics
+        assert m["tracking_error_m"] is None and m["mission_complete"] is False
+        assert m["sim_time_s"] == pytest.approx(seconds)
+
+
 def test_wall_impact_metrics():
     r = run(SilConfig(scenario="wall", sensors="noisy", seed=1, speed=2.0))
     m = r.metrics
