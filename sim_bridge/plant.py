@@ -891,7 +891,7 @@ class Plant:
     def _evaluate_free(self, s: tuple[float, ...], x: Sequence[float]):
         """``_evaluate`` at a state where nothing touches (the same expressions, so the same
         bits), with R's rows and the body rates from the same sines and cosines."""
-        ph, dph, th, dth, ps, dps, X, vx, Y, vy, Z, vz = x
+        ph, dph, th, dth, ps, dps, _, vx, _, vy, _, vz = x
         a1, _, a3, _, a5, _, _, _, im, _, g = self._c
         t, kphi, kth, kpsi, g2, g4 = s
         p = self.params

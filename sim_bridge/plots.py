@@ -93,14 +93,16 @@ def plot_cor_sweep(rows: Sequence[dict], path: Path, title: str = "") -> Path:
     ax.axhspan(*THESIS_COR_BAND, color="tab:green", alpha=0.15, label="thesis simulations 0.5–0.6")
     ax.axhline(EXPERIMENT_COR, color="tab:green", ls="--", lw=1, label="MiniCoRe experiment 0.556")
     labels = sorted({r.get("label", "") for r in rows})
+    top = 1.05
     for label in labels:
         pts = sorted((r["impact_speed_mps"], r["cor"]) for r in rows
                      if r.get("label", "") == label and r["cor"] is not None)  # fmt: skip
         if pts:
             ax.plot(*zip(*pts, strict=True), "o-", ms=4, label=label or "CoR")
+            top = max(top, 1.05 * max(c for _, c in pts))  # a CoR above 1 stays in view
     ax.set_xlabel("impact speed (m/s)")
     ax.set_ylabel("coefficient of restitution |v_out| / |v_in|")
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, top)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title or "coefficient of restitution against impact speed")

@@ -162,6 +162,25 @@ def test_drag_acts_on_the_air_relative_velocity():
     assert plant.x[10] == pytest.approx(-2.0, abs=1e-9)
 
 
+def test_free_flight_read_outs_are_the_full_evaluation_bit_for_bit():
+    # After a step whose contact check found nothing touching, the read-outs skip the
+    # contact and ground terms; they must give exactly what the full evaluation gives.
+    rng = random.Random(7)
+    params = PlantParams(motor_tau_s=0.02)
+    plant = Plant(params, contact=ContactModel([Plane(1.0, 0.0, 0.0, -10.0)]))
+    plant.external_force_ned, plant.external_moment_body = (0.01, -0.02, 0.0), (0.0, 1e-4, 0.0)
+    plant.wind_ned = (1.0, 0.5, 0.0)
+    fast = 0
+    for k in range(3000):
+        base = 0.5 if k < 1500 else 0.2  # climb off the ground, then sink back onto it
+        plant.step([base + rng.uniform(-0.02, 0.02) for _ in range(4)], DT)
+        quick = plant.sensor_truth(), plant.acceleration(), plant.rotation()
+        fast += plant._free_key is not None
+        plant._free_key = plant._current = None  # force the full evaluation
+        assert (plant.sensor_truth(), plant.acceleration(), plant.rotation()) == quick
+    assert 500 < fast < 3000  # both paths were exercised
+
+
 def test_specific_force_at_rest_is_minus_g():
     for plant in (Plant(), in_air()):  # resting on the gear; hovering at trim
         pwm = (HOVER,) * 4 if not plant.params.ground else (0.0,) * 4
