@@ -13,9 +13,13 @@
 | setpoints to the flight controller      | link      | 50 Hz   |
 
 The measurements arrive in :class:`Sensors`: the sensor drivers fill it when the firmware
-is given its buses (:class:`SensorHal`), the FC link adds the IMU; without a HAL a caller
-fills it directly. The result leaves in :class:`FcCommand`: the collective throttle and
-the attitude setpoints the flight controller's angle mode flies, plus its arming state.
+is given its buses (:class:`SensorHal`); without a HAL a caller fills it directly. Given the
+flight controller's UART (``fc``), the firmware flies through the FC link
+(``firmware_ref.fc_link``): the FC's attitude and accelerometer replace the IMU, the link's
+faults join the drivers' in the commander's health, the controllers wait for the FC to
+report armed, and the command leaves as MSP frames in the link group. The result leaves
+in :class:`FcCommand`: the collective throttle and the attitude setpoints the flight
+controller's angle mode flies, plus its arming state.
 The drivers run in a fixed order (barometer, then compass, on the shared I2C bus), so the
 bus traffic of a run is reproducible and a recorded run replays exactly.
 """
@@ -32,6 +36,9 @@ from firmware_ref.estimation import (
     accel_ned_tilt,
     make_attitude_estimator,
 )
+from firmware_ref.fc_link import FAULT_BITS as FC_FAULT_BITS
+from firmware_ref.fc_link import MspFcLink
+from firmware_ref.hal import Uart
 from firmware_ref.params import Params
 from firmware_ref.scheduler import Scheduler
 
@@ -110,7 +117,9 @@ class FcCommand:
 class Firmware:
     """The ESP32's flight logic, advanced one tick at a time by ``tick(now_us)``."""
 
-    def __init__(self, params: Params | None = None, hal: SensorHal | None = None) -> None:
+    def __init__(
+        self, params: Params | None = None, hal: SensorHal | None = None, fc: Uart | None = None
+    ) -> None:
         self.params = p = params if params is not None else Params()
         self.scheduler = s = Scheduler.from_params(p)
         for group in ("attitude", "control", "link", "slow"):
@@ -118,7 +127,12 @@ class Firmware:
                 raise ValueError(f"the firmware needs the rate group {group!r}")
         self._gravity = fx.from_float(p["vehicle.gravity"])
         self.sensors = Sensors(self._gravity)
-        self.attitude = make_attitude_estimator(p, s.dt_us("attitude"))
+        self.fc_link = None if fc is None else MspFcLink(fc, p, s.groups["link"].rate_hz)
+        self.attitude = (
+            make_attitude_estimator(p, s.dt_us("attitude"))
+            if self.fc_link is None
+            else self.fc_link.attitude
+        )
         control_dt = s.dt_us("control")
         self.altitude = AltitudeFilter(p, control_dt)
         self.horizontal = HorizontalFilter(p, control_dt)
@@ -142,7 +156,7 @@ class Firmware:
         """One tick of the 1 kHz loop; returns the flight controller's command."""
         s = self.scheduler
         attitude, control, link, slow = self._due[s.ticks % s.cycle]
-        if self.drivers is not None:
+        if self.drivers is not None or self.fc_link is not None:
             self.acquire(now_us)
         if attitude:
             self.estimate_attitude()
@@ -153,15 +167,20 @@ class Firmware:
         if control:
             self.control()
         if link:
-            self.output()
+            self.output(now_us)
         s.ticks += 1
         return self.command
 
     # -- the stages ------------------------------------------------------------------------
 
     def acquire(self, now_us: int) -> None:
-        """Advance the sensor drivers; copy each new measurement into ``sensors``."""
+        """Read the FC link; advance the sensor drivers; copy each new measurement into
+        ``sensors``."""
         d, m, seq = self.drivers, self.sensors, self._seq
+        if self.fc_link is not None:
+            self.fc_link.receive(now_us, m)
+        if d is None:
+            return
         d.update(now_us)
         baro, compass, gnss = d.baro, d.compass, d.gnss
         if baro.seq != seq[0]:
@@ -205,6 +224,8 @@ class Firmware:
         st.health = m.health
         if self.drivers is not None:
             st.health = (m.health & ~SensorDrivers.FAULT_BITS) | self.drivers.faults()
+        if self.fc_link is not None:
+            st.health = (st.health & ~FC_FAULT_BITS) | self.fc_link.faults(now_us)
         st.gnss_ok = m.gnss_ok
         st.link_rx_us = m.link_rx_us
         st.thrust = self._throttle
@@ -212,7 +233,8 @@ class Firmware:
 
     def control(self) -> None:
         sp, st = self.setpoint, self.state
-        if sp.motors_cut or not sp.motors_armed:
+        fc = self.fc_link
+        if sp.motors_cut or not sp.motors_armed or (fc is not None and not fc.armed):
             self.alt_ctrl.reset()
             self.pos_ctrl.reset()
             self._throttle = self._roll_sp = self._pitch_sp = 0
@@ -227,7 +249,7 @@ class Firmware:
             self.pos_ctrl.reset()
             self._roll_sp = self._pitch_sp = 0
 
-    def output(self) -> None:
+    def output(self, now_us: int = 0) -> None:
         c, sp = self.command, self.setpoint
         c.armed = sp.motors_armed
         c.mode = sp.mode
@@ -235,3 +257,5 @@ class Firmware:
         c.roll = self._roll_sp
         c.pitch = self._pitch_sp
         c.yaw = sp.yaw
+        if self.fc_link is not None:
+            self.fc_link.send(now_us, c)

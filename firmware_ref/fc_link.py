@@ -1,0 +1,446 @@
+"""The ESP32's end of the flight-controller link: MSP to a Betaflight FC over a HAL UART.
+
+The F411 runs Betaflight's attitude estimate and its angle → rate loops; the ESP32 flies it
+as a pilot would, through the sticks of an MSP receiver. Facts: ``/work/shared/reference/
+protocols.md`` §1.5–§1.6 (RX_MSP, arming, flag tables), §3 (framing, layouts) and §9 (the
+request budget, the throttle curve).
+
+Start-up (``identify``): one request at a time, each answered before the next, resent after
+``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS, MSP_MODE_RANGES,
+MSP_RX_MAP, MSP_STATUS. So the channel order (RX map), the AUX channel and range of ARM and
+ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
+flag count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC.
+
+Running (``run``), every link tick (``sched.link_hz``, 50 Hz): one MSP_SET_RAW_RC with
+the sticks, then the polls the budget leaves. Betaflight answers one MSP command per serial
+task run (``fc.msp_rate_hz``, 100 Hz by default); past that its queue grows and the sticks
+arrive later and later (§9). So requests per second (RC + polls) are held to
+``fc.request_share`` of that rate and bytes per second to ``fc.line_share`` of the line;
+:meth:`MspFcLink.budget` gives the figures and the constructor refuses parameters that break
+them. At the defaults: RC 50/s, polls 30/s (MSP_ATTITUDE and MSP_RAW_IMU 11.25/s each,
+MSP_STATUS and MSP_ANALOG 3.75/s each; MSP_STATUS every poll while the FC's arming state
+differs from the one commanded).
+
+Sticks (internal channel order R, P, Y, T, AUX1…, sent in the FC's raw order), with the
+FC's angle-mode scaling (``fc.angle_limit``, ``fc.yaw_rate_max``):
+
+- roll µs = 1500 + 500·φ_sp/limit; pitch µs = 1500 − 500·θ_sp/limit (stick up is nose down;
+  θ > 0 is nose up in FRD);
+- yaw: angle mode's yaw stick is a rate, so the yaw angle loop runs here:
+  r = ``fc.yaw_p``·wrap(ψ_sp − ψ), yaw µs = 1500 + 500·r/``fc.yaw_rate_max``;
+- throttle: the FC maps the stick above ``fc.mincheck_us`` linearly onto idle..1 of each
+  motor, so the collective PWM ratio u becomes mincheck + (2000 − mincheck)·(u − idle)/(1 −
+  idle); 1000 while disarmed or with the collective at zero;
+- AUX: ARM in the middle of its range while commanded armed (and held low while the FC
+  reports a reason not to arm, so the FC's ARM_SWITCH latch is not tripped; lowered for one
+  frame when it was), ANGLE always in the middle of its range.
+
+Read back: MSP_ATTITUDE (roll and pitch, 0.1°, pitch positive nose down) becomes the
+attitude the firmware's position loops use (:class:`FcAttitude`; yaw comes from the ESP32's
+own compass through the heading filter, as the F411 has none); MSP_RAW_IMU's accelerometer
+(Betaflight's body frame is forward-left-up) becomes the specific force in FRD for the
+position filters; MSP_STATUS the FC's armed state, angle mode and arming-disable flags;
+MSP_ANALOG the battery voltage. No valid frame for ``fc.lost_ms`` sets FC_LINK_LOST, armed
+commanded but not reached for ``fc.arm_block_ms`` sets FC_ARMING_BLOCKED
+(``protocol.fleet.HEALTH_BITS``); the commander acts on them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from firmware_ref import fixed as fx
+from firmware_ref.estimation import HeadingFilter
+from firmware_ref.hal import Uart
+from firmware_ref.params import Params
+from protocol import msp
+from protocol.fleet import HEALTH_BITS
+
+__all__ = ["FcAttitude", "LinkBudget", "MspFcLink"]
+
+FC_LINK_LOST = HEALTH_BITS["FC_LINK_LOST"]
+FC_ARMING_BLOCKED = HEALTH_BITS["FC_ARMING_BLOCKED"]
+FAULT_BITS = FC_LINK_LOST | FC_ARMING_BLOCKED
+
+BOX_ARM = 0  # permanent box ids (msp_box.c)
+BOX_ANGLE = 1
+
+IDENTIFY = (
+    msp.MSP_API_VERSION,
+    msp.MSP_FC_VARIANT,
+    msp.MSP_BOXIDS,
+    msp.MSP_MODE_RANGES,
+    msp.MSP_RX_MAP,
+    msp.MSP_STATUS,
+)
+# One poll cycle; MSP_STATUS takes every slot while the FC's arming state lags the command.
+POLL_CYCLE = (
+    msp.MSP_ATTITUDE,
+    msp.MSP_RAW_IMU,
+    msp.MSP_ATTITUDE,
+    msp.MSP_STATUS,
+    msp.MSP_RAW_IMU,
+    msp.MSP_ATTITUDE,
+    msp.MSP_RAW_IMU,
+    msp.MSP_ANALOG,
+)
+# reply payload sizes for the budget (Betaflight 4.5 / master MSP_STATUS: 24 / 27 + extra)
+_REPLY_PAYLOAD = {
+    msp.MSP_ATTITUDE: 6,
+    msp.MSP_RAW_IMU: 18,
+    msp.MSP_STATUS: 27,
+    msp.MSP_ANALOG: 9,
+}
+_V1_OVERHEAD = 6  # $ M dir size cmd ... ck
+_STICK_MID = 1500
+_STICK_HALF = 500
+_STICK_MIN = 1000
+_STICK_MAX = 2000
+
+
+@dataclass(frozen=True)
+class LinkBudget:
+    """What the link asks of the FC and the line per second, against what they allow."""
+
+    rc_hz: float
+    polls_per_s: float
+    requests_per_s: float
+    fc_commands_per_s: float  # the FC's MSP processing rate
+    tx_bytes_per_s: float  # ESP32 → FC
+    rx_bytes_per_s: float  # FC → ESP32
+    line_bytes_per_s: float  # baud / 10 (8N1)
+
+    @property
+    def request_load(self) -> float:
+        return self.requests_per_s / self.fc_commands_per_s
+
+    @property
+    def line_load(self) -> float:
+        return max(self.tx_bytes_per_s, self.rx_bytes_per_s) / self.line_bytes_per_s
+
+
+class FcAttitude:
+    """The attitude the firmware flies on when an FC estimates it: roll and pitch from
+    MSP_ATTITUDE, yaw from the ESP32's compass (the :class:`AttitudeEstimator` interface:
+    ``update`` takes the compass samples; the IMU arguments are the FC's business)."""
+
+    __slots__ = ("fresh", "heading", "pitch", "roll", "tilt", "yaw")
+
+    def __init__(self, params: Params, dt_us: int) -> None:
+        self.heading = HeadingFilter(params, dt_us)
+        self.roll = self.pitch = self.yaw = 0
+        self.tilt = fx.sincos(0) + fx.sincos(0)
+        self.fresh = False  # an FC attitude has arrived since start
+
+    def set_fc(self, roll: int, pitch: int) -> None:
+        """An MSP_ATTITUDE reply, in Q16 rad (FRD)."""
+        self.roll, self.pitch = roll, pitch
+        self.tilt = fx.sincos(roll) + fx.sincos(pitch)
+        self.fresh = True
+
+    def update(
+        self,
+        p: int,
+        q: int,
+        r: int,
+        ax: int,
+        ay: int,
+        az: int,
+        mag: tuple[int, int, int] | None = None,
+    ) -> tuple[int, int, int]:
+        if mag is not None:
+            self.yaw = self.heading.update(0, mag=mag, tilt=self.tilt)
+        return self.roll, self.pitch, self.yaw
+
+
+class MspFcLink:
+    """The FC link over MSP. ``receive(now_us, sensors)`` every tick, ``send(now_us, cmd)``
+    every link tick; ``attitude``, ``armed``, ``angle_mode``, ``faults(now_us)`` for the rest
+    of the firmware."""
+
+    def __init__(self, uart: Uart, params: Params, link_hz: int | None = None) -> None:
+        p = params
+        self.uart = uart
+        self.link_hz = link_hz if link_hz is not None else p["sched.link_hz"]
+        self.attitude = FcAttitude(p, 1_000_000 // p["sched.attitude_hz"])
+        self._parser = msp.MspParser(msp.DIR_REPLY + msp.DIR_ERROR)
+        self._channels = p["fc.rc_channels"]
+        self._limit = fx.from_float(p["fc.angle_limit"])
+        self._yaw_max = fx.from_float(p["fc.yaw_rate_max"])
+        self._yaw_p = fx.from_float(p["fc.yaw_p"])
+        self._idle = fx.from_float(p["fc.motor_idle"])
+        self._mincheck = p["fc.mincheck_us"]
+        self._g = fx.from_float(p["vehicle.gravity"])
+        self._acc_lsb = p["fc.acc_lsb_per_g"]
+        self._timeout_us = p["fc.reply_timeout_ms"] * 1000
+        self._lost_us = p["fc.lost_ms"] * 1000
+        self._arm_block_us = p["fc.arm_block_ms"] * 1000
+        self._polls_per_tick = self._poll_rate(p) / self.link_hz
+        self.budget_limits = (p["fc.request_share"], p["fc.line_share"])
+        self._msp_rate = p["fc.msp_rate_hz"]
+        self._baud = p["fc.baud"]
+        b = self.budget()
+        if b.request_load > p["fc.request_share"] + 1e-9:
+            raise ValueError(
+                f"FC link over budget: {b.requests_per_s:.0f} MSP requests/s against an FC that "
+                f"processes {b.fc_commands_per_s:.0f}/s (fc.request_share {p['fc.request_share']})"
+            )
+        if b.line_load > p["fc.line_share"] + 1e-9:
+            raise ValueError(
+                f"FC link over budget: {max(b.tx_bytes_per_s, b.rx_bytes_per_s):.0f} bytes/s on "
+                f"a {p['fc.baud']}-baud line ({b.line_bytes_per_s:.0f} bytes/s)"
+            )
+        # what the FC told us
+        self.api_version: tuple[int, int] | None = None
+        self.variant = ""
+        self.box_ids: list[int] = []
+        self.mode_ranges: list[dict] = []
+        self.rcmap: list[int] = list(msp.DEFAULT_RCMAP)
+        self.armed = False
+        self.angle_mode = False
+        self.arming_flags = 0
+        self.arming_flag_count = 0
+        self.battery_v: int | None = None  # Q16 V
+        self._aux_arm: tuple[int, int, int] | None = None  # aux index, on µs, off µs
+        self._aux_angle: tuple[int, int] | None = None  # aux index, on µs
+        # link state
+        self.identified = False
+        self._step = 0  # index into IDENTIFY
+        self._outstanding: dict[int, int] = {}  # cmd → time sent (µs)
+        self._credit = 0.0
+        self._poll_i = 0
+        self._started_us: int | None = None
+        self.last_rx_us: int | None = None
+        self._arm_pending_since: int | None = None
+        self._cycle_switch = False
+        self.unsupported: set[int] = set()
+        self.stats = {"rc_sent": 0, "polls_sent": 0, "replies": 0, "errors": 0, "timeouts": 0}
+
+    # -- the budget -----------------------------------------------------------------------
+
+    def _poll_rate(self, p: Params) -> float:
+        """Polls per second: what the FC's processing rate leaves after the RC frames, and
+        no more than the line carries (the larger of the two directions)."""
+        by_fc = p["fc.request_share"] * p["fc.msp_rate_hz"] - self.link_hz
+        line = p["fc.line_share"] * p["fc.baud"] / 10.0
+        tx_room = line - self.link_hz * (_V1_OVERHEAD + 2 * self._channels)
+        rx_room = line - self.link_hz * _V1_OVERHEAD
+        by_line = min(tx_room / _V1_OVERHEAD, rx_room / _mean_reply())
+        return max(0.0, min(by_fc, by_line))
+
+    def budget(self) -> LinkBudget:
+        """Requests and bytes per second of the running link at these parameters."""
+        polls = self._polls_per_tick * self.link_hz
+        rc_frame = _V1_OVERHEAD + 2 * self._channels
+        tx = self.link_hz * rc_frame + polls * _V1_OVERHEAD
+        rx = self.link_hz * _V1_OVERHEAD + polls * _mean_reply()
+        return LinkBudget(
+            float(self.link_hz),
+            polls,
+            self.link_hz + polls,
+            float(self._msp_rate),
+            tx,
+            rx,
+            self._baud / 10.0,
+        )
+
+    # -- receiving ------------------------------------------------------------------------
+
+    def receive(self, now_us: int, sensors) -> None:
+        """Read what the FC sent; apply each reply to the link state and ``sensors``."""
+        if self._started_us is None:
+            self._started_us = now_us
+        data = self.uart.read()
+        if data:
+            for frame in self._parser.feed(data):
+                self._on_frame(now_us, frame, sensors)
+        timeout = self._timeout_us
+        for cmd, sent in list(self._outstanding.items()):
+            if now_us - sent > timeout:
+                del self._outstanding[cmd]
+                self.stats["timeouts"] += 1
+
+    def _on_frame(self, now_us: int, frame: msp.MspFrame, sensors) -> None:
+        cmd = frame.cmd
+        self.last_rx_us = now_us
+        self._outstanding.pop(cmd, None)
+        if frame.direction == msp.DIR_ERROR:
+            self.stats["errors"] += 1
+            self.unsupported.add(cmd)
+            if not self.identified and cmd == IDENTIFY[self._step]:
+                self._step += 1  # an FC without it: go on with what we know
+                self._check_identified()
+            return
+        self.stats["replies"] += 1
+        f = frame.fields
+        if not f and cmd != msp.MSP_SET_RAW_RC:
+            return
+        if cmd == msp.MSP_ATTITUDE:
+            roll = fx.muldiv(f["roll"], fx.PI, 1800)
+            pitch = -fx.muldiv(f["pitch"], fx.PI, 1800)
+            self.attitude.set_fc(roll, pitch)
+        elif cmd == msp.MSP_RAW_IMU:
+            ax, ay, az = f["acc"]
+            g, lsb = self._g, self._acc_lsb
+            sensors.ax = fx.muldiv(ax, g, lsb)
+            sensors.ay = -fx.muldiv(ay, g, lsb)
+            sensors.az = -fx.muldiv(az, g, lsb)
+        elif cmd == msp.MSP_STATUS:
+            self._on_status(f)
+        elif cmd == msp.MSP_ANALOG:
+            v = f.get("batteryVoltage")
+            self.battery_v = (
+                fx.muldiv(v, fx.ONE, 100)
+                if v is not None
+                else fx.muldiv(f["legacyBatteryVoltage"], fx.ONE, 10)
+            )
+            sensors.battery_v = self.battery_v
+        elif cmd == msp.MSP_API_VERSION:
+            self.api_version = (f["apiVersionMajor"], f["apiVersionMinor"])
+        elif cmd == msp.MSP_FC_VARIANT:
+            self.variant = f["flightControllerIdentifier"]
+        elif cmd == msp.MSP_BOXIDS:
+            self.box_ids = list(f["permanentIds"])
+        elif cmd == msp.MSP_MODE_RANGES:
+            self.mode_ranges = [dict(r) for r in f["modeRanges"]]
+            self._aux_arm, self._aux_angle = _aux_channels(self.mode_ranges)
+        elif cmd == msp.MSP_RX_MAP:
+            self.rcmap = list(f["rcmap"])
+        if not self.identified and cmd == IDENTIFY[self._step]:
+            self._step += 1
+            self._check_identified()
+
+    def _check_identified(self) -> None:
+        if self._step >= len(IDENTIFY):
+            self.identified = True
+
+    def _on_status(self, f) -> None:
+        active = msp.active_boxes(f, self.box_ids) if self.box_ids else []
+        self.armed = BOX_ARM in active
+        self.angle_mode = BOX_ANGLE in active
+        self.arming_flag_count = f.get("armingDisableFlagsCount", 0)
+        self.arming_flags = f.get("armingDisableFlags", 0)
+
+    # -- sending --------------------------------------------------------------------------
+
+    def send(self, now_us: int, cmd) -> None:
+        """One link tick: during start-up the next identification request; then the sticks
+        for ``cmd`` (an ``FcCommand``) and the polls the budget allows."""
+        if self._started_us is None:
+            self._started_us = now_us
+        if not self.identified:
+            want = IDENTIFY[self._step]
+            if want not in self._outstanding:
+                self._request(now_us, want)
+            return
+        self._track_arming(now_us, cmd)
+        self.uart.write(msp.encode_request(msp.MSP_SET_RAW_RC, self.rc_payload(cmd)))
+        self.stats["rc_sent"] += 1
+        self._credit += self._polls_per_tick
+        while self._credit >= 1.0:
+            self._credit -= 1.0
+            self._request(now_us, self._next_poll(cmd))
+
+    def _request(self, now_us: int, cmd: int) -> None:
+        self.uart.write(msp.encode_request(cmd))
+        self._outstanding[cmd] = now_us
+        self.stats["polls_sent"] += 1
+
+    def _next_poll(self, cmd) -> int:
+        if bool(cmd.armed) != self.armed:
+            return msp.MSP_STATUS
+        for _ in range(len(POLL_CYCLE)):
+            c = POLL_CYCLE[self._poll_i]
+            self._poll_i = (self._poll_i + 1) % len(POLL_CYCLE)
+            if c not in self.unsupported:
+                return c
+        return msp.MSP_STATUS
+
+    def _track_arming(self, now_us: int, cmd) -> None:
+        if cmd.armed and not self.armed:
+            if self._arm_pending_since is None:
+                self._arm_pending_since = now_us
+        else:
+            self._arm_pending_since = None
+
+    def arm_switch_blocked(self) -> bool:
+        """Whether the FC reports a reason not to arm other than the switch latch itself."""
+        count = self.arming_flag_count
+        latch = 1 << (count - 1) if count else 0
+        return bool(self.arming_flags & ~latch)
+
+    def rc_payload(self, cmd) -> bytes:
+        """MSP_SET_RAW_RC for ``cmd`` in the FC's raw channel order."""
+        ch = [_STICK_MID] * self._channels
+        ch[3] = _STICK_MIN
+        flying = cmd.armed and self.armed and cmd.throttle > 0
+        if flying:
+            ch[0] = _stick(_STICK_MID + fx.muldiv(cmd.roll, _STICK_HALF, self._limit))
+            ch[1] = _stick(_STICK_MID - fx.muldiv(cmd.pitch, _STICK_HALF, self._limit))
+            err = fx.wrap_pi(cmd.yaw - self.attitude.yaw)
+            rate = fx.mul(self._yaw_p, err)
+            ch[2] = _stick(_STICK_MID + fx.muldiv(rate, _STICK_HALF, self._yaw_max))
+            thr = cmd.throttle - self._idle
+            if thr > 0:
+                span = _STICK_MAX - self._mincheck
+                ch[3] = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
+            else:
+                ch[3] = self._mincheck
+        for i in range(4, self._channels):
+            ch[i] = _STICK_MIN
+        if self._aux_angle is not None and 4 + self._aux_angle[0] < self._channels:
+            ch[4 + self._aux_angle[0]] = self._aux_angle[1]
+        if self._aux_arm is not None and 4 + self._aux_arm[0] < self._channels:
+            index, on, off = self._aux_arm
+            high = bool(cmd.armed)
+            if high and not self.armed:
+                count = self.arming_flag_count
+                latch = 1 << (count - 1) if count else 0
+                if self.arming_flags & latch:
+                    high = False  # cycle the switch low to clear the FC's latch
+                elif self.arming_flags:
+                    high = False  # the FC would refuse and latch: wait
+            ch[4 + index] = on if high else off
+        raw = msp.raw_from_internal(ch, self.rcmap)
+        return msp.encode_payload(msp.MSP_SET_RAW_RC, channels=raw)
+
+    # -- health ---------------------------------------------------------------------------
+
+    def faults(self, now_us: int) -> int:
+        """FC_LINK_LOST and FC_ARMING_BLOCKED as they stand at ``now_us``."""
+        bits = 0
+        heard = self.last_rx_us if self.last_rx_us is not None else self._started_us
+        if heard is not None and now_us - heard > self._lost_us:
+            bits |= FC_LINK_LOST
+        if self._arm_pending_since is not None and (
+            now_us - self._arm_pending_since > self._arm_block_us or self._aux_arm is None
+        ):
+            bits |= FC_ARMING_BLOCKED
+        return bits
+
+
+def _mean_reply() -> float:
+    """Mean bytes of a poll's reply over the poll cycle."""
+    return sum(_V1_OVERHEAD + _REPLY_PAYLOAD[c] for c in POLL_CYCLE) / len(POLL_CYCLE)
+
+
+def _stick(us: int) -> int:
+    return _STICK_MIN if us < _STICK_MIN else _STICK_MAX if us > _STICK_MAX else us
+
+
+def _aux_channels(ranges) -> tuple[tuple[int, int, int] | None, tuple[int, int] | None]:
+    """(aux index, on µs, off µs) of the ARM range and (aux index, on µs) of ANGLE's, from
+    MSP_MODE_RANGES (unused slots have start = end)."""
+    arm = angle = None
+    for r in ranges:
+        start, end = r["startStep"], r["endStep"]
+        if start >= end:
+            continue
+        lo, hi = msp.step_to_us(start), msp.step_to_us(end)
+        on = (lo + hi) // 2
+        if r["permanentId"] == BOX_ARM and arm is None:
+            off = _STICK_MIN if not lo <= _STICK_MIN <= hi else _STICK_MAX
+            arm = (r["auxChannelIndex"], on, off)
+        elif r["permanentId"] == BOX_ANGLE and angle is None:
+            angle = (r["auxChannelIndex"], on)
+    return arm, angle
