@@ -44,6 +44,7 @@ from sim_bridge.clock import SimClock
 __all__ = [
     "CQLOG_VERSION",
     "BaudEvent",
+    "CommandEvent",
     "CqLog",
     "CqlogError",
     "Divergence",
@@ -158,7 +159,22 @@ class EndEvent:
         return None
 
 
-Event = I2cEvent | UartEvent | BaudEvent | EndEvent
+@dataclass(frozen=True, slots=True)
+class CommandEvent:
+    """An operator command handed to the firmware's commander at ``t`` (``name`` is the
+    commander method, ``args`` its JSON arguments): what the ground link will carry as
+    packets, recorded so a rerun of a SIL flight gets the same commands at the same ticks."""
+
+    t: int
+    name: str
+    args: tuple = ()
+
+    @property
+    def device(self) -> None:
+        return None
+
+
+Event = I2cEvent | UartEvent | BaudEvent | EndEvent | CommandEvent
 DeviceKey = tuple  # ("i2c", bus, addr) or ("uart", port)
 
 
@@ -189,6 +205,10 @@ def encode_event(event: Event) -> str:
         return line + (', "initial": true}' if event.initial else "}")
     if isinstance(event, EndEvent):
         return f'{{"t": {event.t}, "kind": "end", "events": {event.events}}}'
+    if isinstance(event, CommandEvent):
+        return json.dumps(
+            {"t": event.t, "kind": "cmd", "name": event.name, "args": list(event.args)}
+        )
     raise TypeError(f"not a cqlog event: {event!r}")
 
 
@@ -269,6 +289,13 @@ def decode_event(obj: Any) -> Event | None:
         return BaudEvent(t, _port(obj), _int(obj, "baud", 1), initial)
     if kind == "end":
         return EndEvent(t, _int(obj, "events", 0))
+    if kind == "cmd":
+        name, args = obj.get("name"), obj.get("args", [])
+        if not isinstance(name, str) or not name.isidentifier() or name.startswith("_"):
+            raise CqlogError(f"'name' is {name!r}, expected a command name")
+        if not isinstance(args, list):
+            raise CqlogError(f"'args' is {args!r}, expected a list")
+        return CommandEvent(t, name, tuple(args))
     if isinstance(kind, str) and kind:
         return None
     raise CqlogError(f"'kind' is {kind!r}, expected a string")
@@ -393,6 +420,10 @@ class LogWriter:
 
     def uart(self, t: int, port: str, direction: str, data: bytes, i: int = 0) -> None:
         self.write(UartEvent(t, port, direction, bytes(data), i))
+
+    def command(self, t: int, name: str, args: Iterable[Any] = ()) -> None:
+        """An operator command (``cmd`` event)."""
+        self.write(CommandEvent(t, name, tuple(args)))
 
     def baud(self, t: int, port: str, baud: int, initial: bool = False) -> None:
         self.write(BaudEvent(t, port, baud, initial))
@@ -788,6 +819,7 @@ class Replay:
         self._now: int | None = None
         self.divergence: Divergence | None = None
         self._summary = ReplaySummary()
+        self._commands: deque[CommandEvent] = deque()
         self._fetch()
 
     @classmethod
@@ -837,6 +869,9 @@ class Replay:
             return
 
     def _dispatch(self, event: Event) -> None:
+        if isinstance(event, CommandEvent):
+            self._commands.append(event)
+            return
         if isinstance(event, I2cEvent):
             channel = self._i2c.get(event.bus)
             if channel is not None:
@@ -862,7 +897,17 @@ class Replay:
             self._dispatch(self._pending)
             self._fetch()
 
+    def commands_due(self, now_us: int) -> list[CommandEvent]:
+        """The recorded operator commands up to ``now_us`` not yet handed out, in order."""
+        self._pull(now_us)
+        out = []
+        while self._commands and self._commands[0].t <= now_us:
+            out.append(self._commands.popleft())
+        return out
+
     def _opened(self, event: Event) -> bool:
+        if isinstance(event, CommandEvent):
+            return True
         if isinstance(event, I2cEvent):
             return event.bus in self._i2c
         return event.port in self._uart  # type: ignore[union-attr]
@@ -873,6 +918,7 @@ class Replay:
         for port in self._uart.values():
             yield port.rx
             yield port.out
+        yield self._commands
 
     @property
     def end_us(self) -> int | None:

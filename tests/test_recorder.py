@@ -20,6 +20,7 @@ from sim_bridge.devices.bus import VirtualI2cBus
 from sim_bridge.devices.uart import UartLink
 from sim_bridge.recorder import (
     BaudEvent,
+    CommandEvent,
     CqlogError,
     EndEvent,
     EndOfLog,
@@ -298,6 +299,37 @@ def test_unknown_kinds_and_keys_are_skipped():
     reader = LogReader(io.BytesIO(data))
     assert list(reader) == [BaudEvent(2, "fc", 115200)]
     assert reader.skipped == 1 and reader.header["future"] == [1] and not reader.complete
+
+
+def test_operator_commands_round_trip_and_replay_at_their_ticks():
+    out = io.StringIO()
+    log = LogWriter(out, source="sim")
+    log.command(500_000, "arm")
+    log.uart(600_000, "gps", "rx", b"\xb5b")
+    log.command(1_000_000, "takeoff", [2.0])
+    log.command(1_000_000, "goto", [10.0, 0.0, -2.0])
+    log.close(end_us=1_000_000)
+    lines = out.getvalue().splitlines()
+    assert json.loads(lines[3]) == {"t": 1000000, "kind": "cmd", "name": "takeoff", "args": [2.0]}
+    events = list(LogReader(as_bytes(out.getvalue())))
+    assert events[0] == CommandEvent(500_000, "arm") and events[2].args == (2.0,)
+    replay = Replay(events)
+    gps = replay.uart("gps")
+    replay.clock.set(0)
+    assert replay.commands_due(0) == [] and not replay.done
+    replay.clock.set(500_000)
+    assert [c.name for c in replay.commands_due(500_000)] == ["arm"]
+    replay.clock.set(600_000)
+    assert gps.read() == b"\xb5b"
+    replay.clock.set(1_000_000)
+    assert [c.name for c in replay.commands_due(1_000_000)] == ["takeoff", "goto"]
+    assert replay.done
+    for bad in (
+        '{"t": 1, "kind": "cmd", "name": "__init__"}',
+        '{"t": 1, "kind": "cmd", "name": "a", "args": 3}',
+    ):
+        with pytest.raises(CqlogError):
+            decode_event(json.loads(bad))
 
 
 def test_end_marker_must_match_and_close_the_log(recorded):
