@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Any
 
 import numpy as np
 
 from firmware_ref.firmware import Sensors
+from sim_bridge.truth import TruthSample
 from sim_bridge.world import World, rotation_body_to_ned
 
-__all__ = ["GaussianStream", "NoisySensors", "TruthSensors", "make_sensors"]
+__all__ = ["GaussianStream", "NoisySensors", "PlantTruth", "TruthSensors", "make_sensors"]
 
 _Q = 65536.0
 Vec3 = tuple[float, float, float]
@@ -88,6 +90,8 @@ class TruthSensors:
         self.noise = GaussianStream(seed)
         self.scale = noise_scale
         self.ticks = 0
+        self.imu = True  # the IMU (False where a flight controller measures it)
+        self.slow = True  # barometer, compass, GNSS (False where chips and drivers do)
 
     def update(self, truth: Truth, out: Sensors) -> None:
         """Write the samples due at this tick into ``out``. ``truth`` is the plant's
@@ -95,9 +99,12 @@ class TruthSensors:
         k = self.ticks
         self.ticks = k + 1
         pos, vel, att, rates, f = truth
-        p, q, r = rates
-        out.p, out.q, out.r = _q(p), _q(q), _q(r)
-        out.ax, out.ay, out.az = _q(f[0]), _q(f[1]), _q(f[2])
+        if self.imu:
+            p, q, r = rates
+            out.p, out.q, out.r = _q(p), _q(q), _q(r)
+            out.ax, out.ay, out.az = _q(f[0]), _q(f[1]), _q(f[2])
+        if not self.slow:
+            return
         if k % self.MAG_EVERY == 0:
             m = self._field_body(att)
             out.mag, out.mag_new = (_q(m[0]), _q(m[1]), _q(m[2])), True
@@ -151,23 +158,26 @@ class NoisySensors(TruthSensors):
         pos, vel, att, rates, f = truth
         # The delay lines hold the truth of every tick; a sample is the value of `delay`
         # ticks ago plus fresh noise.
-        self._gyro.append(rates)
-        self._acc.append(f)
+        if self.imu:
+            self._gyro.append(rates)
+            self._acc.append(f)
+            p, q, r = self._gyro[0]
+            sg = self._s_gyro * _Q
+            n1, n2, n3 = self.noise.three()
+            floor = math.floor
+            out.p = floor(p * _Q + sg * n1 + 0.5)
+            out.q = floor(q * _Q + sg * n2 + 0.5)
+            out.r = floor(r * _Q + sg * n3 + 0.5)
+            fx, fy, fz = self._acc[0]
+            sa = self._s_acc * _Q
+            n1, n2, n3 = self.noise.three()
+            out.ax = floor(fx * _Q + sa * n1 + 0.5)
+            out.ay = floor(fy * _Q + sa * n2 + 0.5)
+            out.az = floor(fz * _Q + sa * n3 + 0.5)
+        if not self.slow:
+            return
         self._baro.append(pos[2])
         self._gnss.append((*pos, *vel))
-        p, q, r = self._gyro[0]
-        sg = self._s_gyro * _Q
-        n1, n2, n3 = self.noise.three()
-        floor = math.floor
-        out.p = floor(p * _Q + sg * n1 + 0.5)
-        out.q = floor(q * _Q + sg * n2 + 0.5)
-        out.r = floor(r * _Q + sg * n3 + 0.5)
-        fx, fy, fz = self._acc[0]
-        sa = self._s_acc * _Q
-        n1, n2, n3 = self.noise.three()
-        out.ax = floor(fx * _Q + sa * n1 + 0.5)
-        out.ay = floor(fy * _Q + sa * n2 + 0.5)
-        out.az = floor(fz * _Q + sa * n3 + 0.5)
         if k % self.MAG_EVERY == 0:
             m = self._field_body(att)
             sm = self._s_mag
@@ -191,3 +201,25 @@ def make_sensors(mode: str, world: World, seed: int, noise_scale: float = 1.0) -
     if mode == "noisy":
         return NoisySensors(world, seed, noise_scale)
     raise ValueError(f"sensor mode {mode!r}: choose truth or noisy (chips comes later)")
+
+
+class PlantTruth:
+    """The plant as a truth source for the virtual chips (``sim_bridge.truth.Truth``): the
+    plant's state now, whatever ``t_us`` a chip asks at (the runner steps the chips in the
+    same tick as the plant), built once per plant step."""
+
+    def __init__(self, plant: Any, world: World) -> None:
+        self.plant = plant
+        self.world = world
+        self._key = -1
+        self._sample: TruthSample | None = None
+
+    def sample(self, t_us: int) -> TruthSample:
+        plant = self.plant
+        if plant.steps != self._key or self._sample is None:
+            self._key = plant.steps
+            pos, vel, att, rates, _, _ = plant.sensor_truth()
+            self._sample = TruthSample(
+                round(plant.t * 1e6), pos, vel, plant.acceleration(), att, rates, self.world
+            )
+        return self._sample

@@ -20,10 +20,13 @@ scenario's metrics, named with their units.
 
 from __future__ import annotations
 
+import bisect
 import csv
+import hashlib
 import itertools
 import json
 import math
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,14 +34,19 @@ from typing import Any
 
 import numpy as np
 
-from firmware_ref.commander import MISSIONS, Mode
-from firmware_ref.firmware import Firmware
+from firmware_ref.commander import MISSIONS, Mode, Result
+from firmware_ref.drivers.suite import SensorHal
+from firmware_ref.firmware import FcCommand, Firmware
 from firmware_ref.params import PARAMS, Params
+from sim_bridge.clock import SimClock
 from sim_bridge.contact import CONTACT_SETS, ContactModel, Plane
+from sim_bridge.devices.uart import UartLink
 from sim_bridge.fc_inline import InlineFlightController
 from sim_bridge.plant import Plant, PlantParams
+from sim_bridge.recorder import LogWriter, RecordingI2cBus, RecordingUart
 from sim_bridge.scenarios import Scenario, build_scenario
-from sim_bridge.sensing import make_sensors
+from sim_bridge.sensing import PlantTruth, make_sensors
+from sim_bridge.sensors import SensorRig
 from sim_bridge.world import World
 
 __all__ = ["SERIES", "ContactEvent", "SilConfig", "SilResult", "run"]
@@ -47,6 +55,9 @@ TICK_US = 1000
 RECORD_EVERY = 10  # ticks: the time series is 100 Hz
 KEPT_WINDOW_S = 5.0
 TUMBLE_PITCH_RAD = math.radians(80.0)
+OPERATOR_RETRY_S = 10.0
+OPERATOR_RETRY_EVERY_S = 0.25
+RETRYABLE = {Result.NOT_ARMED, Result.NO_GNSS_FIX, Result.BUSY, Result.SENSOR_UNHEALTHY}
 _ZERO3 = (0.0, 0.0, 0.0)
 SERIES = (
     "t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw",
@@ -72,6 +83,16 @@ class SilConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
     contact_set: str = "calibrated"
     contact_variant: str = "equations"
+    record: str | Path | None = None  # write the run's HAL traffic to this cqlog
+
+    def to_header(self) -> dict[str, Any]:
+        """The configuration as the cqlog header's ``info.sil`` (JSON values)."""
+        return {
+            "scenario": self.scenario, "seed": self.seed, "duration_s": self.duration_s,
+            "sensors": self.sensors, "fc": self.fc, "speed": self.speed,
+            "noise_scale": self.noise_scale, "overrides": dict(self.overrides),
+            "contact_set": self.contact_set, "contact_variant": self.contact_variant,
+        }  # fmt: skip
 
 
 @dataclass
@@ -124,6 +145,99 @@ class SilResult:
         return [series_path, metrics_path, contacts_path]
 
 
+class OutputDigest:
+    """A running digest of the firmware's output (every tick's ``FcCommand``): two runs with
+    the same digest commanded the flight controller identically, bit for bit."""
+
+    def __init__(self) -> None:
+        self._h = hashlib.blake2b(digest_size=16)
+        self._last: tuple[int, ...] | None = None
+        self._pack = struct.Struct("<6q").pack
+
+    def add(self, cmd: FcCommand) -> None:
+        t = cmd.as_tuple()
+        if t != self._last:
+            self._last = t
+            self._h.update(self._pack(*t))
+        else:
+            self._h.update(b".")
+
+    def hexdigest(self) -> str:
+        return self._h.hexdigest()
+
+
+# -- flight controllers -----------------------------------------------------------------------
+
+
+class _InlineFc:
+    """``--fc inline``: the attitude cascade inside the loop (``sim_bridge.fc_inline``)."""
+
+    uart = None
+    measures_imu = False
+
+    def __init__(self, params: Params) -> None:
+        self.fc = InlineFlightController(params, TICK_US)
+
+    def pwm(self, now_us, cmd, fw, rates, f_body, plant):
+        est, m = fw.attitude, fw.sensors
+        return self.fc.update(cmd, (est.roll, est.pitch, est.yaw), (m.p, m.q, m.r))
+
+    def metrics(self) -> dict[str, Any]:
+        return {}
+
+
+class _VirtualFc:
+    """``--fc virtual``: the virtual F411 behind a simulated UART at ``fc.baud``, speaking MSP
+    to the firmware's FC link, measuring the IMU itself."""
+
+    measures_imu = True
+
+    def __init__(self, params: Params, clock: SimClock, seed: int) -> None:
+        from sim_bridge.flight_controller import F411Config, VirtualF411
+
+        baud = params["fc.baud"]
+        self.line = UartLink(clock, host_baud=baud, device_baud=baud)
+        self.uart = self.line.host
+        # the scenario's t = 0 is taken as well after power-on: Betaflight's 5 s boot grace
+        # has passed
+        self.fc = VirtualF411(self.line.device, params, F411Config(boot_grace_s=0.0), seed=seed)
+
+    def pwm(self, now_us, cmd, fw, rates, f_body, plant):
+        b = plant.battery
+        return self.fc.step(now_us, rates, f_body, (b.voltage, b.current_a, b.mah_drawn))
+
+    def metrics(self) -> dict[str, Any]:
+        return {}
+
+
+def make_flight_controller(config: SilConfig, params: Params, clock: SimClock):
+    """The flight controller of ``--fc``: ``inline`` or ``virtual``."""
+    if config.fc == "inline":
+        return _InlineFc(params)
+    if config.fc == "virtual":
+        return _VirtualFc(params, clock, config.seed)
+    raise ValueError(f"flight controller {config.fc!r}: choose inline or virtual")
+
+
+def make_sensor_source(config: SilConfig, plant: Plant, world: World, clock: SimClock,
+                       fc_has_imu: bool):  # fmt: skip
+    """The firmware's sensors for ``--sensors``: (a model writing ``Sensors`` directly or
+    None, the virtual chips or None). With ``chips`` the barometer, compass and GNSS are
+    the virtual chips the firmware's drivers read; the IMU comes from the flight controller
+    over its link, or, with the inline FC, from the noisy model."""
+    if config.sensors == "chips":
+        rig = SensorRig(PlantTruth(plant, world), clock, seed=config.seed,
+                        noise=config.noise_scale > 0)  # fmt: skip
+        if fc_has_imu:
+            return None, rig
+        imu = make_sensors("noisy", world, config.seed, config.noise_scale)
+        imu.slow = False
+        return imu, rig
+    sensors = make_sensors(config.sensors, world, config.seed, config.noise_scale)
+    sensors.imu = not fc_has_imu
+    return sensors, None
+
+
 def _split_overrides(overrides: dict[str, Any]) -> tuple[dict, dict, dict]:
     firmware, plant, contact = {}, {}, {}
     for name, value in overrides.items():
@@ -161,14 +275,41 @@ def build_world(config: SilConfig, scenario: Scenario) -> tuple[Params, Plant]:
 
 def run(config: SilConfig) -> SilResult:
     """Fly one scenario; return its series, contact events and metrics."""
-    if config.fc != "inline":
-        raise ValueError(f"flight controller {config.fc!r}: only 'inline' exists yet")
     scenario = build_scenario(config.scenario, duration_s=config.duration_s, speed=config.speed)
     params, plant = build_world(config, scenario)
     world = World()
-    fw = Firmware(params)
-    fc = InlineFlightController(params, TICK_US)
-    sensors = make_sensors(config.sensors, world, config.seed, config.noise_scale)
+    clock = SimClock()
+    fc = make_flight_controller(config, params, clock)
+    sensors, rig = make_sensor_source(config, plant, world, clock, fc_has_imu=fc.measures_imu)
+    log = None
+    hal = rig.hal() if rig is not None else None
+    fc_uart = fc.uart
+    if config.record is not None:
+        if fc_uart is None:
+            raise ValueError(
+                "--record needs a flight controller over a UART (--fc virtual, msp:URL, ...): "
+                "with --fc inline the IMU does not cross the HAL, so a rerun could not repeat it"
+            )
+        info = {"sil": config.to_header(), "tick_us": TICK_US, "start_us": 0}
+        log = LogWriter(config.record, source="sim", params=dict(params), info=info)
+        if hal is not None:
+            hal = SensorHal(
+                i2c=RecordingI2cBus(hal.i2c, log, clock, 0),
+                gps=RecordingUart(hal.gps, log, clock, "gps"),
+            )
+        fc_uart = RecordingUart(fc_uart, log, clock, "fc")
+    try:
+        return _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig,
+                    hal, log)  # fmt: skip
+    except BaseException:
+        if log is not None:
+            log.abort()
+        raise
+
+
+def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log):
+    fw = Firmware(params, hal=hal, fc=fc_uart)
+    inline = fc.uart is None
     commands = sorted(scenario.commands, key=lambda c: c[0])
     ticks = round(scenario.duration_s * 1e6 / TICK_US)
     rec: dict[str, list[float]] = {name: [] for name in SERIES}
@@ -183,23 +324,37 @@ def run(config: SilConfig) -> SilResult:
     q16 = 1.0 / 65536
     m = fw.sensors
     commander = fw.commander
+    outputs = OutputDigest()
     wall_start = time.perf_counter()
     for k in range(ticks):
         now = k * TICK_US
         t = now * 1e-6
+        clock.set(now)
         while commands and commands[0][0] <= t:
-            _, name, args = commands.pop(0)
+            due, name, args, *deadline = commands.pop(0)
+            if log is not None:
+                log.command(now, name, args)
             if name == "cut_motors":
                 motors_cut = True
-            else:
-                getattr(commander, name)(*args)
+                continue
+            result = getattr(commander, name)(*args)
+            # the operator presses again while the drone is not ready (sensors starting up,
+            # not armed yet), as long as OPERATOR_RETRY_S allows
+            limit = deadline[0] if deadline else due + OPERATOR_RETRY_S
+            if result in RETRYABLE and t + OPERATOR_RETRY_EVERY_S <= limit:
+                bisect.insort(commands, (t + OPERATOR_RETRY_EVERY_S, name, args, limit),
+                              key=lambda c: c[0])  # fmt: skip
         pos, vel, att, rates, f_body, _ = plant.sensor_truth()
-        sensors.update((pos, vel, att, rates, f_body), m)
-        m.battery_v = math.floor(plant.battery.voltage * 65536 + 0.5)
+        if rig is not None:
+            rig.step(now)
+        if sensors is not None:
+            sensors.update((pos, vel, att, rates, f_body), m)
+        if inline:
+            m.battery_v = math.floor(plant.battery.voltage * 65536 + 0.5)
         m.link_rx_us = now
         cmd = fw.tick(now)
-        est = fw.attitude
-        pwm = fc.update(cmd, (est.roll, est.pitch, est.yaw), (m.p, m.q, m.r))
+        outputs.add(cmd)
+        pwm = fc.pwm(now, cmd, fw, rates, f_body, plant)
         if motors_cut:
             pwm = (0.0, 0.0, 0.0, 0.0)
         try:
@@ -247,6 +402,8 @@ def run(config: SilConfig) -> SilResult:
             for name, value in zip(SERIES, row, strict=True):
                 rec[name].append(value)
     wall_time = time.perf_counter() - wall_start
+    if log is not None:
+        log.close(end_us=k * TICK_US)
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
     sim_time = (ticks if crashed_at is None else k + 1) * TICK_US * 1e-6
     if crashed_at is not None and in_contact:
@@ -259,6 +416,8 @@ def run(config: SilConfig) -> SilResult:
         metrics["crash_time_s"] = round(crashed_at, 3)
         if metrics.get("control_kept") is None and contacts:
             metrics["control_kept"] = False
+    metrics.update(fc.metrics())
+    metrics["firmware_digest"] = outputs.hexdigest()
     metrics["sim_time_s"] = round(sim_time, 3)
     metrics["wall_time_s"] = round(wall_time, 3)
     metrics["realtime_factor"] = round(sim_time / wall_time, 1) if wall_time > 0 else None
