@@ -59,7 +59,8 @@ class _Wire:
         now = self.clock.now_us()
         while self.inflight:
             start, per, data, tx_baud = self.inflight[0]
-            arrived = min(len(data), int((now - start) / per)) if now >= start else 0
+            # the epsilon: a stop bit ending exactly now has arrived, float rounding or not
+            arrived = min(len(data), int((now - start) / per + 1e-6)) if now >= start else 0
             if arrived <= 0:
                 break
             chunk = data[:arrived]
