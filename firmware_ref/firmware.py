@@ -41,6 +41,9 @@ from firmware_ref.fc_link import MspFcLink
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
 from firmware_ref.scheduler import Scheduler
+from protocol.fleet import HEALTH_BITS
+
+BARO_FAULT = HEALTH_BITS["BARO_FAULT"]
 
 __all__ = ["FcCommand", "Firmware", "SensorHal", "Sensors"]
 
@@ -209,6 +212,10 @@ class Firmware:
         baro = None
         if m.baro_new:
             baro, m.baro_new = m.baro_z, False
+        if st.health & BARO_FAULT:
+            # no barometer: the altitude from the GNSS fixes, so a failsafe landing still
+            # knows where the ground is
+            baro = m.gnss_d if m.gnss_new and m.gnss_ok else None
         st.pos_d, st.vel_d = self.altitude.update(acc_d, baro)
         fix = vel = None
         if m.gnss_new:

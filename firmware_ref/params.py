@@ -166,6 +166,7 @@ _ALL = [
     _p("baro.ground_samples", 50, "samples", 1, 1000, "chosen: 0.7 s; σ/√50 ≈ 1 cm"),
     _p("baro.reinit_after", 10, "failures", 1, 1000, "chosen: reset + PROM re-read"),
     _p("baro.fail_after", 20, "failures", 1, 10_000, "chosen: FAILED after this many in a row"),
+    _p("baro.stuck_ms", 2000, "ms", 100, 60_000, "ArduPilot BARO_DATA_CHANGE_TIMEOUT_MS"),
     _p("baro.prom_tries", 3, "reads", 1, 100, "chosen: bad PROM reads before giving up"),
     _p("baro.retry_min_us", 1000, "µs", 1, 10_000_000, "chosen: first back-off after an error"),
     _p("baro.retry_max_us", 100_000, "µs", 1, 10_000_000, "chosen: longest back-off"),

@@ -711,9 +711,15 @@ def _replay_rerun(args: argparse.Namespace) -> int:
     import json
 
     from sim_bridge.replay import rerun, rerun_report
+    from sim_bridge.sil_replay import is_sil_log, rerun_sil, sil_rerun_report
 
     try:
-        result = rerun(args.log)
+        if is_sil_log(args.log):  # the whole firmware on a SIL flight
+            result = rerun_sil(args.log)
+            report = sil_rerun_report
+        else:  # the drivers on a sensor recording
+            result = rerun(args.log)
+            report = rerun_report
     except ValueError as exc:  # CqlogError, or parameters in the header that do not check
         raise JobError(str(exc)) from None
     except OSError as exc:
@@ -721,7 +727,7 @@ def _replay_rerun(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"log": args.log, **result.to_dict()}, separators=(",", ":")))
     else:
-        print("\n".join(rerun_report(result, args.log)))
+        print("\n".join(report(result, args.log)))
     return 0 if result.ok else 1
 
 

@@ -38,9 +38,11 @@ from firmware_ref.commander import MISSIONS, Mode, Result
 from firmware_ref.drivers.suite import SensorHal
 from firmware_ref.firmware import FcCommand, Firmware
 from firmware_ref.params import PARAMS, Params
+from protocol.fleet import HEALTH_BITS
 from sim_bridge.clock import SimClock
 from sim_bridge.contact import CONTACT_SETS, ContactModel, Plane
 from sim_bridge.devices.uart import UartLink
+from sim_bridge.faults import FaultPlan
 from sim_bridge.fc_inline import InlineFlightController
 from sim_bridge.plant import Plant, PlantParams
 from sim_bridge.recorder import LogWriter, RecordingI2cBus, RecordingUart
@@ -55,6 +57,7 @@ TICK_US = 1000
 RECORD_EVERY = 10  # ticks: the time series is 100 Hz
 KEPT_WINDOW_S = 5.0
 TUMBLE_PITCH_RAD = math.radians(80.0)
+HEALTH_FROM_TICK = 3000  # health events are reported from 3 s on (after the start-up)
 OPERATOR_RETRY_S = 10.0
 OPERATOR_RETRY_EVERY_S = 0.25
 RETRYABLE = {Result.NOT_ARMED, Result.NO_GNSS_FIX, Result.BUSY, Result.SENSOR_UNHEALTHY}
@@ -84,6 +87,7 @@ class SilConfig:
     contact_set: str = "calibrated"
     contact_variant: str = "equations"
     record: str | Path | None = None  # write the run's HAL traffic to this cqlog
+    faults: list[str] = field(default_factory=list)  # --fault specs (sim_bridge.faults)
 
     def to_header(self) -> dict[str, Any]:
         """The configuration as the cqlog header's ``info.sil`` (JSON values)."""
@@ -92,6 +96,7 @@ class SilConfig:
             "sensors": self.sensors, "fc": self.fc, "speed": self.speed,
             "noise_scale": self.noise_scale, "overrides": dict(self.overrides),
             "contact_set": self.contact_set, "contact_variant": self.contact_variant,
+            "faults": list(self.faults),
         }  # fmt: skip
 
 
@@ -279,11 +284,23 @@ def run(config: SilConfig) -> SilResult:
     params, plant = build_world(config, scenario)
     world = World()
     clock = SimClock()
+    faults = FaultPlan(config.faults, config.seed)
+    faults.check_sensors(config.sensors == "chips")
     fc = make_flight_controller(config, params, clock)
     sensors, rig = make_sensor_source(config, plant, world, clock, fc_has_imu=fc.measures_imu)
     log = None
     hal = rig.hal() if rig is not None else None
     fc_uart = fc.uart
+    if faults:
+        if rig is not None:
+            faults.apply_rig(rig)
+            hal = SensorHal(
+                faults.wrap_i2c(hal.i2c, clock), faults.wrap_uart(hal.gps, clock, "gps")
+            )
+        if fc_uart is not None:
+            fc_uart = faults.wrap_uart(fc_uart, clock, "fc")
+        elif faults.of("fc", "uart:fc"):
+            raise ValueError("FC link faults need a flight controller over a UART (--fc virtual)")
     if config.record is not None:
         if fc_uart is None:
             raise ValueError(
@@ -300,14 +317,15 @@ def run(config: SilConfig) -> SilResult:
         fc_uart = RecordingUart(fc_uart, log, clock, "fc")
     try:
         return _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig,
-                    hal, log)  # fmt: skip
+                    hal, log, faults)  # fmt: skip
     except BaseException:
         if log is not None:
             log.abort()
         raise
 
 
-def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log):
+def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log,
+         faults):  # fmt: skip
     fw = Firmware(params, hal=hal, fc=fc_uart)
     inline = fc.uart is None
     commands = sorted(scenario.commands, key=lambda c: c[0])
@@ -325,6 +343,9 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     m = fw.sensors
     commander = fw.commander
     outputs = OutputDigest()
+    health_seen = 0
+    health_events: list[tuple[float, str]] = []
+    state = fw.state
     wall_start = time.perf_counter()
     for k in range(ticks):
         now = k * TICK_US
@@ -345,6 +366,8 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
                 bisect.insort(commands, (t + OPERATOR_RETRY_EVERY_S, name, args, limit),
                               key=lambda c: c[0])  # fmt: skip
         pos, vel, att, rates, f_body, _ = plant.sensor_truth()
+        if faults:
+            rates, f_body = faults.imu(now, rates, f_body)
         if rig is not None:
             rig.step(now)
         if sensors is not None:
@@ -355,6 +378,13 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         cmd = fw.tick(now)
         outputs.add(cmd)
         pwm = fc.pwm(now, cmd, fw, rates, f_body, plant)
+        if faults:
+            pwm = faults.motors(now, pwm)
+        if state.health != health_seen:
+            new = state.health & ~health_seen
+            health_seen = state.health
+            if k >= HEALTH_FROM_TICK:  # not the sensors' start-up
+                health_events += [(t, name) for name, bit in HEALTH_BITS.items() if new & bit]
         if motors_cut:
             pwm = (0.0, 0.0, 0.0, 0.0)
         try:
@@ -417,6 +447,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         if metrics.get("control_kept") is None and contacts:
             metrics["control_kept"] = False
     metrics.update(fc.metrics())
+    metrics["health_events"] = [f"{t_s:.2f} {name}" for t_s, name in health_events]
     metrics["firmware_digest"] = outputs.hexdigest()
     metrics["sim_time_s"] = round(sim_time, 3)
     metrics["wall_time_s"] = round(wall_time, 3)

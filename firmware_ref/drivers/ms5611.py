@@ -51,6 +51,9 @@ Health
 - FAILED after baro.fail_after failures in a row; the driver keeps retrying at the
   back-off's pace and the first good pressure brings it back to OK. A bad PROM (above) is
   FAILED for good; only :meth:`Ms5611.restart` (a power cycle) tries again.
+- FAILED while the raw pressure (D1) has repeated itself bit for bit for baro.stuck_ms
+  (a frozen chip; a real one's last bits move with every conversion), counted as ``stuck``;
+  no pressure is published until D1 moves again, which brings it back to OK.
 - ``update`` never raises: HAL errors (``HalError``) are caught; the arithmetic has no
   division and cannot raise on any 24-bit input.
 
@@ -302,7 +305,7 @@ class Ms5611:
     ``update(now_us)`` once per tick. Outputs: ``z`` (Q16 m, NED, relative to the ground
     reference), ``pressure_pa``, ``temperature_centi_c``, ``t_us``, ``seq``; ``health``,
     ``stats`` (a Counter: nack, bus_stuck, bus_error, short_read, adc_not_ready,
-    adc_stuck_high, implausible, prom_crc, prom_blank, reinit), ``prom`` (the 8 words once
+    adc_stuck_high, implausible, stuck, prom_crc, prom_blank, reinit), ``prom`` (the 8 words once
     valid), ``ground_pa_q8``.
     """
 
@@ -315,6 +318,8 @@ class Ms5611:
         "_cmd_d2",
         "_conv_start",
         "_conv_us",
+        "_d1_last",
+        "_d1_since",
         "_d2",
         "_due_us",
         "_errors",
@@ -332,6 +337,7 @@ class Ms5611:
         "_reading_d2",
         "_reinit_after",
         "_state",
+        "_stuck_us",
         "ground_pa_q8",
         "health",
         "pressure_pa",
@@ -362,6 +368,7 @@ class Ms5611:
         self._reinit_after = params["baro.reinit_after"]
         self._fail_after = params["baro.fail_after"]
         self._prom_tries = params["baro.prom_tries"]
+        self._stuck_us = params["baro.stuck_ms"] * 1000
         retry_min, retry_max = params["baro.retry_min_us"], params["baro.retry_max_us"]
         if retry_min > retry_max:
             raise ValueError(
@@ -395,6 +402,8 @@ class Ms5611:
         self._prom_words = [0] * 8
         self._prom_index = 0
         self._d2 = 0
+        self._d1_last = -1
+        self._d1_since = 0
         self._reading_d2 = True
         self._left = 0
         self._conv_start = 0
@@ -504,6 +513,14 @@ class Ms5611:
         self._left -= 1
         if self._left <= 0:
             self._reading_d2 = True
+        if raw != self._d1_last:
+            self._d1_last, self._d1_since = raw, now
+        elif now - self._d1_since >= self._stuck_us:
+            # a 24-bit pressure conversion repeating itself bit for bit for seconds is not a
+            # still atmosphere but a frozen chip (ArduPilot's "data change" timeout)
+            self.stats["stuck"] += 1
+            self.health = Health.FAILED
+            return
         self._errors = 0
         if self._alt is None:
             self._ground_sum += p
