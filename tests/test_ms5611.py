@@ -473,8 +473,10 @@ def test_driver_recovers_the_survey_altitude_within_the_noise(survey_noisy):
 @pytest.mark.parametrize(("prom", "temp_c"), [(None, 25.0), (PX4_18790_PROM, 5.0)])
 def test_driver_recovers_pressure_and_temperature_exactly_without_noise(prom, temp_c):
     # a fixed temperature: with the world's (it falls 0.0065 K/m) the D2 a pressure is
-    # compensated with is up to 40 ms old, which a real driver lives with too
-    rig = Rig(noise_m=0.0, prom=prom, temperature_c=temp_c)
+    # compensated with is up to 40 ms old, which a real driver lives with too. Without noise
+    # a still drone's D1 repeats exactly, which the driver would rightly take for a frozen
+    # chip: its stuck timeout is set beyond the survey's still phases here
+    rig = Rig(noise_m=0.0, prom=prom, temperature_c=temp_c, params={"baro.stuck_ms": 60_000})
     errors = []
 
     def each(r, new):
@@ -495,6 +497,32 @@ def test_driver_recovers_pressure_and_temperature_exactly_without_noise(prom, te
     assert max(abs(e[0]) for e in errors) <= 1 and max(abs(e[1]) for e in errors) <= 1
     # 1 Pa ≈ 8.5 cm at 1000 m: the rounding of P and of the ground reference, ±4 cm each
     assert max(abs(e[2]) for e in errors) < 0.09
+
+
+def test_a_chip_that_repeats_its_raw_pressure_is_flagged_frozen_and_recovers():
+    rig = Rig(seed=3)
+    rig.run(5_000_000)
+    assert rig.driver.health == Health.OK
+    frozen = {}
+    real = rig.vbus.transfer
+
+    def transfer(addr, write, read_len):  # the ADC answers freeze (a hung chip)
+        if read_len == 3 and write == b"\x00":
+            return frozen.setdefault(rig.driver._reading_d2, real(addr, write, read_len))
+        return real(addr, write, read_len)
+
+    rig.driver._bus = type("Bus", (), {"transfer": staticmethod(transfer)})()
+    seq = rig.driver.seq
+    rig.run(6_900_000)
+    assert rig.driver.health == Health.OK  # 1.9 s of repeats: still believed
+    rig.run(7_100_000)
+    assert rig.driver.health == Health.FAILED and rig.driver.stats["stuck"] > 0
+    published = rig.driver.seq
+    rig.run(8_000_000)
+    assert rig.driver.seq == published > seq  # nothing published while frozen
+    rig.driver._bus = rig.vbus
+    rig.run(8_200_000)
+    assert rig.driver.health == Health.OK and rig.driver.seq > published
 
 
 @pytest.mark.parametrize("temp_c", [-20.0, -30.0])

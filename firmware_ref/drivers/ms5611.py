@@ -545,6 +545,7 @@ class Ms5611:
 
     def _failed(self, now: int) -> None:
         self._errors += 1
+        self._d1_last = -1  # a frozen chip is judged on an unbroken run of good conversions
         backoff = self._backoff
         backoff.failed(now)
         due = backoff.next_us
