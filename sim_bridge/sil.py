@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import gc
 import hashlib
 import itertools
 import json
@@ -44,6 +45,7 @@ from sim_bridge.contact import CONTACT_SETS, ContactModel, Plane
 from sim_bridge.devices.uart import UartLink
 from sim_bridge.faults import FaultPlan
 from sim_bridge.fc_inline import InlineFlightController
+from sim_bridge.pacing import Pacer
 from sim_bridge.plant import Plant, PlantParams
 from sim_bridge.recorder import LogWriter, RecordingI2cBus, RecordingUart
 from sim_bridge.scenarios import Scenario, build_scenario
@@ -88,6 +90,7 @@ class SilConfig:
     contact_variant: str = "equations"
     record: str | Path | None = None  # write the run's HAL traffic to this cqlog
     faults: list[str] = field(default_factory=list)  # --fault specs (sim_bridge.faults)
+    realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.pacing)
 
     def to_header(self) -> dict[str, Any]:
         """The configuration as the cqlog header's ``info.sil`` (JSON values)."""
@@ -179,6 +182,7 @@ class _InlineFc:
 
     uart = None
     measures_imu = False
+    realtime = False  # needs the wall clock (an external flight controller does)
 
     def __init__(self, params: Params) -> None:
         self.fc = InlineFlightController(params, TICK_US)
@@ -196,6 +200,7 @@ class _VirtualFc:
     to the firmware's FC link, measuring the IMU itself."""
 
     measures_imu = True
+    realtime = False
 
     def __init__(self, params: Params, clock: SimClock, seed: int) -> None:
         from sim_bridge.flight_controller import F411Config, VirtualF411
@@ -346,10 +351,16 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     health_seen = 0
     health_events: list[tuple[float, str]] = []
     state = fw.state
+    pacer = Pacer(TICK_US) if config.realtime or fc.realtime else None
+    gc_was_enabled = gc.isenabled()
+    if pacer is not None:
+        gc.disable()  # a collection pause is a late tick; the loop makes few cycles
     wall_start = time.perf_counter()
     for k in range(ticks):
         now = k * TICK_US
         t = now * 1e-6
+        if pacer is not None:
+            pacer.wait(k)
         clock.set(now)
         while commands and commands[0][0] <= t:
             due, name, args, *deadline = commands.pop(0)
@@ -432,6 +443,8 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
             for name, value in zip(SERIES, row, strict=True):
                 rec[name].append(value)
     wall_time = time.perf_counter() - wall_start
+    if gc_was_enabled:
+        gc.enable()
     if log is not None:
         log.close(end_us=k * TICK_US)
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
@@ -447,6 +460,8 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         if metrics.get("control_kept") is None and contacts:
             metrics["control_kept"] = False
     metrics.update(fc.metrics())
+    if pacer is not None:
+        metrics.update(pacer.report().to_dict())
     metrics["health_events"] = [f"{t_s:.2f} {name}" for t_s, name in health_events]
     metrics["firmware_digest"] = outputs.hexdigest()
     metrics["sim_time_s"] = round(sim_time, 3)

@@ -1,0 +1,83 @@
+"""Real-time pacing of a fixed-rate loop: ``--realtime``.
+
+Tick k is due at ``start + k·period`` (absolute: a late tick does not push the ones after it,
+so the loop never drifts). :meth:`Pacer.wait` sleeps until ``spin_us`` before the deadline
+(``time.sleep`` wakes up late by tens to hundreds of µs on a loaded Linux box) and spins on
+``perf_counter_ns`` for the rest. Each tick's lateness (its start minus its deadline) is kept
+for the jitter report; a tick that starts a whole period or more late is a missed tick.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["JitterReport", "Pacer"]
+
+
+@dataclass(frozen=True)
+class JitterReport:
+    """Lateness of tick starts against their absolute deadlines, µs."""
+
+    ticks: int
+    p50_us: float
+    p99_us: float
+    max_us: float
+    missed: int  # ticks that started a period or more late
+    drift_us: float  # the last tick's lateness: the schedule's drift over the run
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {
+            "tick_jitter_p50_us": round(self.p50_us, 1),
+            "tick_jitter_p99_us": round(self.p99_us, 1),
+            "tick_jitter_max_us": round(self.max_us, 1),
+            "missed_ticks": self.missed,
+            "ticks_paced": self.ticks,
+        }
+
+
+class Pacer:
+    """Holds a loop to ``period_us``; call :meth:`wait` with the tick number before each tick."""
+
+    def __init__(self, period_us: int, spin_us: int = 1500) -> None:
+        if period_us <= 0 or spin_us < 0:
+            raise ValueError(f"period {period_us!r} µs and spin {spin_us!r} µs: need > 0 and ≥ 0")
+        self.period_ns = period_us * 1000
+        self.spin_ns = spin_us * 1000
+        self.start_ns: int | None = None
+        self._late = np.zeros(1 << 16, dtype=np.int64)
+        self._n = 0
+
+    def wait(self, k: int) -> int:
+        """Return when tick ``k`` is due (at once if it is late); its lateness in ns."""
+        now = time.perf_counter_ns()
+        if self.start_ns is None:
+            self.start_ns = now - k * self.period_ns
+        deadline = self.start_ns + k * self.period_ns
+        ahead = deadline - now - self.spin_ns
+        if ahead > 0:
+            time.sleep(ahead * 1e-9)
+        now = time.perf_counter_ns()
+        while now < deadline:
+            now = time.perf_counter_ns()
+        late = now - deadline
+        if self._n == len(self._late):
+            self._late = np.concatenate([self._late, np.zeros_like(self._late)])
+        self._late[self._n] = late
+        self._n += 1
+        return late
+
+    def report(self) -> JitterReport:
+        late = self._late[: self._n] / 1000.0
+        if not len(late):
+            return JitterReport(0, 0.0, 0.0, 0.0, 0, 0.0)
+        return JitterReport(
+            len(late),
+            float(np.percentile(late, 50)),
+            float(np.percentile(late, 99)),
+            float(late.max()),
+            int(np.count_nonzero(late >= self.period_ns / 1000.0)),
+            float(late[-1]),
+        )
