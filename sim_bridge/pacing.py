@@ -41,9 +41,12 @@ class JitterReport:
 class Pacer:
     """Holds a loop to ``period_us``; call :meth:`wait` with the tick number before each tick."""
 
-    def __init__(self, period_us: int, spin_us: int = 1500) -> None:
+    def __init__(self, period_us: int, spin_us: int = 1500, clock_ns=time.perf_counter_ns,
+                 sleep=time.sleep) -> None:  # fmt: skip
         if period_us <= 0 or spin_us < 0:
             raise ValueError(f"period {period_us!r} µs and spin {spin_us!r} µs: need > 0 and ≥ 0")
+        self._clock = clock_ns
+        self._sleep = sleep
         self.period_ns = period_us * 1000
         self.spin_ns = spin_us * 1000
         self.start_ns: int | None = None
@@ -52,16 +55,17 @@ class Pacer:
 
     def wait(self, k: int) -> int:
         """Return when tick ``k`` is due (at once if it is late); its lateness in ns."""
-        now = time.perf_counter_ns()
+        clock = self._clock
+        now = clock()
         if self.start_ns is None:
             self.start_ns = now - k * self.period_ns
         deadline = self.start_ns + k * self.period_ns
         ahead = deadline - now - self.spin_ns
         if ahead > 0:
-            time.sleep(ahead * 1e-9)
-        now = time.perf_counter_ns()
+            self._sleep(ahead * 1e-9)
+        now = clock()
         while now < deadline:
-            now = time.perf_counter_ns()
+            now = clock()
         late = now - deadline
         if self._n == len(self._late):
             self._late = np.concatenate([self._late, np.zeros_like(self._late)])
