@@ -8,8 +8,7 @@ Subcommands:
   vectors  write golden vectors of the fixed-point flight logic for a C port
   record   run the sensor drivers against the virtual chips over a scripted flight, to a cqlog
   replay   decode a cqlog chip by chip (default), or rerun our drivers on it (--rerun)
-
-Later subcommands (``sil``) join as their issues land.
+  bridge   bridge hil: the plant to a flight controller in MAVLink HIL mode
 Errors are one line on stderr: exit 2 for a bad command line, 1 for a failed job.
 """
 
@@ -69,16 +68,32 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")
     sil.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
     sil.add_argument(
-        "--sensors", choices=("truth", "noisy"), default="noisy",
-        help="exact plant values, or the noise and delay of thesis table 4.1 (default)",
+        "--sensors", choices=("truth", "noisy", "chips"), default="noisy",
+        help="exact plant values; the noise and delay of thesis table 4.1 (default); or chips: "
+        "the virtual MS5611, IST8310 and NEO-M8 read byte by byte by the firmware's drivers",
     )  # fmt: skip
     sil.add_argument(
         "--noise-scale", type=_positive_float, default=1.0, metavar="X",
         help="multiply every noise amplitude (the thesis's doubled noise: 2)",
     )  # fmt: skip
     sil.add_argument(
-        "--fc", choices=("inline",), default="inline",
-        help="the flight controller: inline = the attitude cascade inside the loop",
+        "--fc", default="inline", metavar="FC",
+        help="the flight controller: inline (the attitude cascade inside the loop, default) or "
+        "virtual (the virtual F411 behind a simulated 115200-baud UART, over MSP)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--record", metavar="LOG",
+        help="write every byte that crosses the firmware's HAL to a cqlog (needs an FC over a "
+        "UART); 'replay --rerun LOG' flies the firmware on it again",
+    )  # fmt: skip
+    sil.add_argument(
+        "--fault", action="append", default=[], metavar="SPEC",
+        help="inject a fault, e.g. gps:off@30, baro:stuck@20, baro:glitch=+5m@20, "
+        "i2c:nack@12-12.5, uart:gps:garbage=0.01, fc:silent@40, motor3:out@25; repeatable",
+    )  # fmt: skip
+    sil.add_argument(
+        "--realtime", action="store_true",
+        help="pace the 1 kHz ticks against the wall clock and report the tick jitter",
     )  # fmt: skip
     sil.add_argument(
         "--speed", type=_positive_float, default=2.0, metavar="V",
@@ -268,6 +283,27 @@ def _fit_names(text: str) -> tuple[str, ...]:
 
 
 def _add_sweep(sub) -> None:
+    bridge = sub.add_parser(
+        "bridge",
+        help="bridge the plant to an external flight controller",
+        description="Bridges from the simulated plant to a flight controller outside this process.",
+    )
+    bridge_sub = bridge.add_subparsers(dest="bridge", metavar="BRIDGE", required=True)
+    hil = bridge_sub.add_parser(
+        "hil",
+        help="MAVLink hardware-in-the-loop (PX4's HIL_SENSOR / HIL_ACTUATOR_CONTROLS)",
+        description=(
+            "The plant to a flight controller in MAVLink HIL mode: HIL_SENSOR at the sensor "
+            "rate, HIL_GPS at 10 Hz, HIL_STATE_QUATERNION; the FC's HIL_ACTUATOR_CONTROLS "
+            "drive the motors. --mavlink takes pymavlink connection strings: udpin:HOST:PORT, "
+            "udpout:HOST:PORT, tcp:HOST:PORT, or a serial device with ,BAUD."
+        ),
+    )
+    from sim_bridge import hil as hil_module
+
+    hil_module.add_arguments(hil)
+    hil.set_defaults(func=lambda args: hil_module.run_from_args(args))
+
     sweep = sub.add_parser(
         "sweep",
         help="sweep a scenario parameter in parallel (sweep cor: CoR against impact speed)",
@@ -525,6 +561,9 @@ def cmd_sil(args: argparse.Namespace) -> int:
         overrides=dict(args.set),
         contact_set=args.contact_set,
         contact_variant=args.contact_variant,
+        record=args.record,
+        faults=list(args.fault),
+        realtime=args.realtime,
     )
     try:
         result = run(config)
@@ -553,6 +592,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
     width = max(len(k) for k in result.metrics)
     for name, value in result.metrics.items():
         print(f"  {name:<{width}}  {value}")
+    if args.record:
+        written.append(Path(args.record))
     for path in written:
         print(f"wrote {path}")
     return 0
