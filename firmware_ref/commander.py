@@ -956,11 +956,14 @@ class Commander:
         health = self._health = state.health
         self._batt_v = v = state.battery_v
 
-        # Monitors
-        if v < self._crit_v:
+        # Monitors (0 V: no reading yet, as before the FC link's first MSP_ANALOG; pre-arm
+        # still refuses then, as the voltage is below the low threshold)
+        if v <= 0:
+            pass
+        elif v < self._crit_v:
             self._batt_crit = True
             self._batt_low = True
-        if v < self._low_v:
+        if 0 < v < self._low_v:
             if self._batt_low_since is None:
                 self._batt_low_since = now
             if now - self._batt_low_since >= self._debounce_us:

@@ -7,7 +7,7 @@ request budget, the throttle curve).
 
 Start-up (``identify``): one request at a time, each answered before the next, resent after
 ``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS, MSP_MODE_RANGES,
-MSP_RX_MAP, MSP_STATUS. So the channel order (RX map), the AUX channel and range of ARM and
+MSP_RX_MAP, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and range of ARM and
 ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
 flag count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC.
 
@@ -72,6 +72,7 @@ IDENTIFY = (
     msp.MSP_MODE_RANGES,
     msp.MSP_RX_MAP,
     msp.MSP_STATUS,
+    msp.MSP_ANALOG,  # the battery, before the commander's pre-arm check looks at it
 )
 # One poll cycle; MSP_STATUS takes every slot while the FC's arming state lags the command.
 POLL_CYCLE = (

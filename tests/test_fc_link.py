@@ -115,7 +115,7 @@ def test_identification_learns_the_fc_then_sends_rc():
     _p, clock, link, fc, m = make()
     cmd = FcCommand()
     fly(clock, link, fc, m, cmd, 0.3)
-    assert fc.requests[:6] == [1, 2, 119, 34, 64, 101]  # one at a time, in order
+    assert fc.requests[:7] == [1, 2, 119, 34, 64, 101, 110]  # one at a time, in order
     assert link.identified and link.api_version == (1, 46) and link.variant == "BTFL"
     assert link.box_ids == BOXIDS and link.rcmap == [0, 1, 3, 2, 4, 5, 6, 7]
     assert link.angle_mode and not link.armed
@@ -209,7 +209,7 @@ def test_the_default_budget_fits_betaflights_serial_task_and_the_line():
     assert b.line_load < 0.2  # 115200 baud carries 11,520 bytes/s
     # and what the link really sends over 10 s matches the budget
     fly(clock, link, fc, m, FcCommand(), 10.0)
-    n = len(fc.requests) - 6
+    n = len(fc.requests) - 7
     assert n / 10 == pytest.approx(b.requests_per_s, rel=0.02)
 
 
