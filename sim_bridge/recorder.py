@@ -149,10 +149,12 @@ class BaudEvent:
 @dataclass(frozen=True, slots=True)
 class EndEvent:
     """The marker a cleanly closed log ends with: recording covered firmware time up to ``t``
-    and wrote ``events`` events."""
+    and wrote ``events`` events; ``digest`` (optional) is the recorder's digest of what the
+    firmware output over the run (a SIL run's ``firmware_digest``), for a rerun to match."""
 
     t: int
     events: int
+    digest: str | None = None
 
     @property
     def device(self) -> None:
@@ -204,7 +206,8 @@ def encode_event(event: Event) -> str:
         )
         return line + (', "initial": true}' if event.initial else "}")
     if isinstance(event, EndEvent):
-        return f'{{"t": {event.t}, "kind": "end", "events": {event.events}}}'
+        line = f'{{"t": {event.t}, "kind": "end", "events": {event.events}'
+        return line + (f', "digest": {json.dumps(event.digest)}}}' if event.digest else "}")
     if isinstance(event, CommandEvent):
         return json.dumps(
             {"t": event.t, "kind": "cmd", "name": event.name, "args": list(event.args)}
@@ -288,7 +291,10 @@ def decode_event(obj: Any) -> Event | None:
             raise CqlogError(f"'initial' is {initial!r}, expected true or false")
         return BaudEvent(t, _port(obj), _int(obj, "baud", 1), initial)
     if kind == "end":
-        return EndEvent(t, _int(obj, "events", 0))
+        digest = obj.get("digest")
+        if digest is not None and not isinstance(digest, str):
+            raise CqlogError(f"'digest' is {digest!r}, expected a string")
+        return EndEvent(t, _int(obj, "events", 0), digest)
     if kind == "cmd":
         name, args = obj.get("name"), obj.get("args", [])
         if not isinstance(name, str) or not name.isidentifier() or name.startswith("_"):
@@ -428,15 +434,16 @@ class LogWriter:
     def baud(self, t: int, port: str, baud: int, initial: bool = False) -> None:
         self.write(BaudEvent(t, port, baud, initial))
 
-    def close(self, end_us: int | None = None) -> None:
+    def close(self, end_us: int | None = None, digest: str | None = None) -> None:
         """Write the end marker (recording covered firmware time up to ``end_us``, by default
-        the last event's time) and close the file if the writer opened it."""
+        the last event's time; ``digest``: see :class:`EndEvent`) and close the file if the
+        writer opened it."""
         if self.closed:
             return
         end = end_us if end_us is not None else (self.last_t or 0)
         if self.last_t is not None and end < self.last_t:
             raise ValueError(f"end time {end} µs is before the last event at {self.last_t} µs")
-        self._put(encode_event(EndEvent(end, self.events_written)))
+        self._put(encode_event(EndEvent(end, self.events_written, digest)))
         self.closed = True
         if self._owned:
             self._file.close()

@@ -116,7 +116,7 @@ def demo(duration_s: float | None = None, **_: Any) -> Scenario:
     ]
     return Scenario(
         "demo",
-        duration_s or 58.0,
+        duration_s or 64.0,
         [
             (0.5, "arm", ()),
             (1.0, "takeoff", (CRUISE_ALT_M,)),

@@ -446,7 +446,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     if gc_was_enabled:
         gc.enable()
     if log is not None:
-        log.close(end_us=k * TICK_US)
+        log.close(end_us=k * TICK_US, digest=outputs.hexdigest())
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
     sim_time = (ticks if crashed_at is None else k + 1) * TICK_US * 1e-6
     if crashed_at is not None and in_contact:

@@ -13,6 +13,7 @@ expected and actual bytes).
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -23,11 +24,13 @@ from firmware_ref.firmware import Firmware
 from firmware_ref.params import Params
 from sim_bridge.recorder import (
     CqlogError,
+    EndEvent,
     EndOfLog,
     LogReader,
     Replay,
     ReplayDivergence,
     ReplaySummary,
+    decode_event,
 )
 from sim_bridge.sil import OutputDigest
 
@@ -47,10 +50,15 @@ class SilRerunResult:
     digest: str
     recorded: dict[str, Any]
     commands: int
+    recorded_digest: str | None = None
 
     @property
     def ok(self) -> bool:
         return self.summary.ok and self.ended == "complete"
+
+    @property
+    def diverged(self) -> bool:
+        return self.ended in ("divergence", "outputs differ")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -59,6 +67,7 @@ class SilRerunResult:
             "ticks": self.ticks,
             "last_t_us": self.last_t,
             "firmware_digest": self.digest,
+            "recorded_digest": self.recorded_digest,
             "commands": self.commands,
             "recorded": self.recorded,
             "replay": self.summary.to_dict(),
@@ -122,13 +131,30 @@ def rerun_sil(
     summary = replay.finish()
     reader = replay.reader
     ended = "complete"
+    end = replay.end or (_end_marker(source) if isinstance(source, (str, os.PathLike)) else None)
+    recorded_digest = end.digest if end is not None else None
     if summary.divergence is not None:
         ended = "divergence"
-    elif not (reader and reader.complete):
+    elif not (reader and reader.complete) and end is None:
         ended = "end of log"
-    return SilRerunResult(
-        summary, ended, ticks, last_t, digest.hexdigest(), dict(recorded), commands
-    )
+    elif recorded_digest is not None and recorded_digest != digest.hexdigest():
+        # every byte written matched, yet the commands differ: outputs the HAL did not carry
+        ended = "outputs differ"
+    return SilRerunResult(summary, ended, ticks, last_t, digest.hexdigest(), dict(recorded),
+                          commands, recorded_digest)  # fmt: skip
+
+
+def _end_marker(path: str | os.PathLike) -> EndEvent | None:
+    """The end marker of a log file, read from its last line (without reading the log)."""
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        f.seek(max(0, f.tell() - 512))
+        tail = f.read().rstrip(b"\n").rsplit(b"\n", 1)[-1]
+    try:
+        event = decode_event(json.loads(tail))
+    except (ValueError, CqlogError):
+        return None
+    return event if isinstance(event, EndEvent) else None
 
 
 def sil_rerun_report(result: SilRerunResult, name: str) -> list[str]:
@@ -137,7 +163,7 @@ def sil_rerun_report(result: SilRerunResult, name: str) -> list[str]:
     head = (
         f"rerun of {name}: ok, the firmware reproduced the recorded flight"
         if result.ok
-        else f"rerun of {name}: {'DIVERGED' if result.ended == 'divergence' else result.ended}"
+        else f"rerun of {name}: {'DIVERGED: ' if result.diverged else ''}{result.ended}"
     )
     s = result.summary
     lines = [
@@ -148,7 +174,8 @@ def sil_rerun_report(result: SilRerunResult, name: str) -> list[str]:
         f"{s.events_replayed} events replayed",
         f"  i2c: {s.i2c_transactions} transactions; uart: {s.uart_reads} reads "
         f"({s.uart_rx_bytes} bytes), {s.uart_writes} writes ({s.uart_tx_bytes} bytes)",
-        f"  firmware_digest {result.digest}",
+        f"  firmware_digest {result.digest} "
+        f"(recorded {result.recorded_digest or 'not in the log'})",
     ]
     if s.divergence is not None:
         lines.append(f"  {s.divergence}")
