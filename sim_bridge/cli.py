@@ -68,18 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument("--duration", type=_positive_float, metavar="S", help="simulated seconds")
     sil.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
     sil.add_argument(
-        "--sensors", choices=("truth", "noisy", "chips"), default="noisy",
-        help="exact plant values; the noise and delay of thesis table 4.1 (default); or chips: "
-        "the virtual MS5611, IST8310 and NEO-M8 read byte by byte by the firmware's drivers",
+        "--sensors", choices=("truth", "noisy", "chips"), default="chips",
+        help="chips (default): the virtual MS5611, IST8310 and NEO-M8, read byte by byte by the "
+        "firmware's drivers; noisy: the values with the noise and delay of thesis table 4.1; "
+        "truth: the exact plant values",
     )  # fmt: skip
     sil.add_argument(
         "--noise-scale", type=_positive_float, default=1.0, metavar="X",
         help="multiply every noise amplitude (the thesis's doubled noise: 2)",
     )  # fmt: skip
     sil.add_argument(
-        "--fc", default="inline", metavar="FC",
-        help="the flight controller: inline (the attitude cascade inside the loop, default) or "
-        "virtual (the virtual F411 behind a simulated 115200-baud UART, over MSP)",
+        "--fc", default="virtual", metavar="FC",
+        help="the flight controller: virtual (default: the virtual F411 behind a simulated "
+        "115200-baud UART, over MSP) or inline (the attitude cascade inside the loop, as the "
+        "thesis's Simulink model)",
     )  # fmt: skip
     sil.add_argument(
         "--record", metavar="LOG",
