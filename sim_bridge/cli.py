@@ -80,8 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument(
         "--fc", default="virtual", metavar="FC",
         help="the flight controller: virtual (default: the virtual F411 behind a simulated "
-        "115200-baud UART, over MSP) or inline (the attitude cascade inside the loop, as the "
-        "thesis's Simulink model)",
+        "115200-baud UART, over MSP), inline (the attitude cascade inside the loop, as the "
+        "thesis's Simulink model), or betaflight-sitl (Betaflight's SITL build over UDP and "
+        "MSP on TCP, in real time; see docs/betaflight-sitl.md)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--fc-pty", action="store_true",
+        help="put the virtual F411 behind a real pseudo-terminal (its path is printed); the "
+        "firmware opens it by path through pyserial",
+    )  # fmt: skip
+    sil.add_argument(
+        "--sitl-host", default="127.0.0.1", metavar="HOST",
+        help="--fc betaflight-sitl: where SITL runs (default 127.0.0.1)",
     )  # fmt: skip
     sil.add_argument(
         "--record", metavar="LOG",
@@ -566,6 +576,9 @@ def cmd_sil(args: argparse.Namespace) -> int:
         record=args.record,
         faults=list(args.fault),
         realtime=args.realtime,
+        fc_pty=args.fc_pty,
+        sitl_host=args.sitl_host,
+        announce=lambda line: print(line, file=sys.stderr, flush=True),
     )
     try:
         result = run(config)

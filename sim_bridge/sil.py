@@ -91,6 +91,9 @@ class SilConfig:
     record: str | Path | None = None  # write the run's HAL traffic to this cqlog
     faults: list[str] = field(default_factory=list)  # --fault specs (sim_bridge.faults)
     realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.pacing)
+    fc_pty: bool = False  # the virtual F411 behind a pseudo-terminal (its path announced)
+    sitl_host: str = "127.0.0.1"  # --fc betaflight-sitl
+    announce: Any = None  # called with a line for the operator (the pty's path), or None
 
     def to_header(self) -> dict[str, Any]:
         """The configuration as the cqlog header's ``info.sil`` (JSON values)."""
@@ -220,13 +223,80 @@ class _VirtualFc:
         return {}
 
 
-def make_flight_controller(config: SilConfig, params: Params, clock: SimClock):
-    """The flight controller of ``--fc``: ``inline`` or ``virtual``."""
+class _PtyFc(_VirtualFc):
+    """``--fc virtual --fc-pty``: the virtual F411 behind a real pseudo-terminal; the
+    firmware's FC link opens the terminal by its path through pyserial, as it would open
+    ``/dev/ttyUSB0``. A pty carries bytes as fast as they come (no baud timing)."""
+
+    def __init__(self, params: Params, clock: SimClock, seed: int, announce) -> None:
+        from sim_bridge.flight_controller import F411Config, VirtualF411
+        from sim_bridge.links import PtyLink, open_link
+
+        baud = params["fc.baud"]
+        self.pty = PtyLink(baud)
+        self.fc = VirtualF411(self.pty, params, F411Config(boot_grace_s=0.0), seed=seed)
+        if announce is not None:
+            announce(f"virtual F411 on {self.pty.path}")
+        self.uart = open_link(self.pty.path, baud=baud)
+        self.path = self.pty.path
+
+    def close(self) -> None:
+        self.uart.close()
+        self.pty.close()
+
+
+class _SitlFc:
+    """``--fc betaflight-sitl``: Betaflight's SITL build is the flight controller. The plant
+    feeds its state packet over UDP and flies the motor outputs it sends back; the firmware's
+    FC link talks MSP to SITL's UART1 TCP port. Runs in real time (SITL's clock follows
+    the packets' pace); see docs/betaflight-sitl.md."""
+
+    measures_imu = True
+    realtime = True
+
+    def __init__(self, params: Params, host: str, world: World) -> None:
+        from sim_bridge.betaflight import BetaflightSitl
+        from sim_bridge.links import open_link
+
+        self.sitl = BetaflightSitl(host)
+        self.world = world
+        try:
+            self.uart = open_link(self.sitl.msp_url, baud=params["fc.baud"])
+        except OSError as exc:
+            self.sitl.close()
+            raise ValueError(
+                f"cannot reach Betaflight SITL's MSP port at {self.sitl.msp_url} ({exc}); "
+                "is SITL running? see docs/betaflight-sitl.md"
+            ) from None
+
+    def pwm(self, now_us, cmd, fw, rates, f_body, plant):
+        return self.sitl.exchange(now_us * 1e-6, plant, self.world)
+
+    def metrics(self) -> dict[str, Any]:
+        st = self.sitl.stats()
+        return {"sitl_reply_fraction": st.get("reply_fraction"),
+                "sitl_latency_median_s": st.get("latency_median_s")}  # fmt: skip
+
+    def close(self) -> None:
+        self.uart.close()
+        self.sitl.close()
+
+
+FC_MODES = ("virtual", "inline", "betaflight-sitl")
+
+
+def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, world: World):
+    """The flight controller of ``--fc``: ``virtual`` (over an in-memory UART, or a pty
+    with ``fc_pty``), ``inline`` or ``betaflight-sitl``."""
     if config.fc == "inline":
         return _InlineFc(params)
     if config.fc == "virtual":
+        if config.fc_pty:
+            return _PtyFc(params, clock, config.seed, config.announce)
         return _VirtualFc(params, clock, config.seed)
-    raise ValueError(f"flight controller {config.fc!r}: choose inline or virtual")
+    if config.fc == "betaflight-sitl":
+        return _SitlFc(params, config.sitl_host, world)
+    raise ValueError(f"flight controller {config.fc!r}: choose {', '.join(FC_MODES)}")
 
 
 def make_sensor_source(config: SilConfig, plant: Plant, world: World, clock: SimClock,
@@ -291,7 +361,7 @@ def run(config: SilConfig) -> SilResult:
     clock = SimClock()
     faults = FaultPlan(config.faults, config.seed)
     faults.check_sensors(config.sensors == "chips")
-    fc = make_flight_controller(config, params, clock)
+    fc = make_flight_controller(config, params, clock, world)
     sensors, rig = make_sensor_source(config, plant, world, clock, fc_has_imu=fc.measures_imu)
     log = None
     hal = rig.hal() if rig is not None else None
@@ -327,6 +397,9 @@ def run(config: SilConfig) -> SilResult:
         if log is not None:
             log.abort()
         raise
+    finally:
+        if hasattr(fc, "close"):
+            fc.close()
 
 
 def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log,
