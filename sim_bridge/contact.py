@@ -447,6 +447,11 @@ class ContactModel:
 
     # ------------------------------------------------------------------ public API
 
+    def may_touch(self, x: float, y: float, z: float) -> bool:
+        """False when no bumper can touch anything from a CoG at (x, y, z) and the model holds
+        no contact memory (a cheap test before :meth:`wrench`)."""
+        return self._mem_live or self._near(x, y, z) is not None
+
     def wrench(
         self,
         pos: Sequence[float],

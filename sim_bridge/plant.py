@@ -391,6 +391,8 @@ class Plant:
         self._details = getattr(contact, "contacts", None)
         self._current: tuple[Any, ...] | None = None  # cache of the read-outs at self.x
         self._free_key: list[float] | None = None  # a state known to touch nothing
+        # a contact model's cheap "nothing within reach" test, if it has one
+        self._may_touch = getattr(contact, "may_touch", None)
         self._end_terms: tuple[float, ...] = ()  # _u_terms of the motor state _free_rk4 ended in
         self._asleep = False  # resting on the ground with nothing changing (see step)
         self._sleep_key: list[Any] = []
@@ -664,7 +666,7 @@ class Plant:
                 if depth0 + r20 * bx + r21 * by + r22 * bz + ez > 0.0:
                     return True
         contact = self.contact
-        if contact is not None:
+        if contact is not None and (self._may_touch is None or self._may_touch(x[6], x[8], x[10])):
             r, w = _rotation_and_rates(x)
             return contact.wrench((x[6], x[8], x[10]), (x[7], x[9], x[11]), r, w)[2]
         return False
@@ -1025,6 +1027,10 @@ class Plant:
             r[0][1] * ax + r[1][1] * ay + r[2][1] * az,
             r[0][2] * ax + r[1][2] * ay + r[2][2] * az,
         )
+
+    def in_contact(self) -> bool:
+        """Whether an obstacle (not the ground) touches at the current state."""
+        return bool(self._readouts()[1][6])
 
     def sensor_truth(self) -> tuple[Vec3, Vec3, Vec3, Vec3, Vec3, bool]:
         """Everything the virtual sensors read, in one call (the SIL's per-tick path):

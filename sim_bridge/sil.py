@@ -484,7 +484,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         # Contact is judged on the state after the step; the cheap flag of the next tick's
         # read-out is that state's, so the full contact state is only built while touching.
         if watch_contacts:
-            now_touching = plant.sensor_truth()[5]
+            now_touching = plant.in_contact()
             if now_touching:
                 f = plant.contact_state().force_ned
                 if not in_contact:
