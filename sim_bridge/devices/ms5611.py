@@ -140,6 +140,7 @@ class Ms5611Chip:
             raise ValueError(f"PROM {prom!r}: expected 6 coefficients or 8 words of 16 bits")
         self.address = 0x77 if csb == 0 else 0x76
         self.truth = truth
+        self._d2_cache: dict[int, int] = {}  # TEMP (0.01 °C) → the D2 code mid-step
         self.noise_m = noise_m
         self.delay_us = delay_us
         self.temperature_c = temperature_c
@@ -308,6 +309,16 @@ class Ms5611Chip:
         return temp, off, sens
 
     def _d2_for(self, temp_c: float) -> int:
+        want = round(temp_c * 100)
+        cache = self._d2_cache
+        d2 = cache.get(want)
+        if d2 is None:
+            d2 = self._d2_search(temp_c)
+            if self._terms(d2)[0] == want:  # the mid-step code depends on ``want`` only
+                cache[want] = d2
+        return d2
+
+    def _d2_search(self, temp_c: float) -> int:
         c5, c6 = self._factory[5], self._factory[6]
         target = temp_c * 100
         a = c6 / 2**23  # TEMP per count of dT (first order)
@@ -348,10 +359,11 @@ class Ms5611Chip:
         def pressure(d1: int) -> int:  # P = (D1·SENS/2^21 − OFF)/2^15, with floors
             return (d1 * sens // 2**21 - off) // 2**15
 
-        # one D1 count moves P by SENS/2^36 ≈ 0.02 Pa: every pascal is reachable
+        # one D1 count moves P by SENS/2^36 ≈ 0.02 Pa: every pascal is reachable; the guess
+        # is within a few counts (the floors), a step about 50 counts wide
         want = round(pressure_pa)
-        first = _first_at_least(pressure, want, guess, 512)
-        d1 = (first + _first_at_least(pressure, want + 1, first, 512) - 1) // 2  # mid-step
+        first = _first_at_least(pressure, want, guess, 64)
+        d1 = (first + _first_at_least(pressure, want + 1, first, 64) - 1) // 2  # mid-step
         return min(max(d1, 1), _CODE_MAX)
 
 

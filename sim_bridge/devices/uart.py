@@ -56,6 +56,8 @@ class _Wire:
         self.sent += len(data)
 
     def receive(self, rx_baud: int, max_bytes: int) -> bytes:
+        if not self.inflight and not self.buffer:
+            return b""  # the common case of a polled, idle line
         now = self.clock.now_us()
         while self.inflight:
             start, per, data, tx_baud = self.inflight[0]
