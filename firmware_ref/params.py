@@ -256,6 +256,11 @@ _ALL = [
         60_000,
         "chosen: commanded armed, FC not: FC_ARMING_BLOCKED",
     ),
+    # -- fleet radio (ESP-NOW; docs/fleet-protocol.md) --------------------------------------------
+    _p("fleet.drone_id", 1, "id", 1, 254, "docs/fleet-protocol.md §4.1: drones are 1..254"),
+    _p("fleet.insecure", False, "bool", 0, 1, "fly without a fleet key (the well-known key)"),
+    _p("fleet.telemetry_hz", 10, "Hz", 1, 50, "docs/fleet-protocol.md §7.1: TELEMETRY 10 Hz"),
+    _p("fleet.heartbeat_hz", 1, "Hz", 1, 10, "docs/fleet-protocol.md §7.1: HEARTBEAT 1 Hz"),
     # -- scheduler (§4.2.9: the fastest loop runs at 1 kHz) -----------------------------------
     _p("sched.tick_hz", 1000, "Hz", 100, 10_000, "§4.2.9"),
     _p("sched.fast_hz", 1000, "Hz", 1, 10_000, "chosen: drivers, links"),
