@@ -93,6 +93,7 @@ class SilConfig:
     realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.pacing)
     fc_pty: bool = False  # the virtual F411 behind a pseudo-terminal (its path announced)
     sitl_host: str = "127.0.0.1"  # --fc betaflight-sitl
+    sitl_ports: dict[str, int] = field(default_factory=dict)  # BetaflightSitl's port options
     announce: Any = None  # called with a line for the operator (the pty's path), or None
 
     def to_header(self) -> dict[str, Any]:
@@ -248,17 +249,18 @@ class _PtyFc(_VirtualFc):
 class _SitlFc:
     """``--fc betaflight-sitl``: Betaflight's SITL build is the flight controller. The plant
     feeds its state packet over UDP and flies the motor outputs it sends back; the firmware's
-    FC link talks MSP to SITL's UART1 TCP port. Runs in real time (SITL's clock follows
-    the packets' pace); see docs/betaflight-sitl.md."""
+    FC link talks MSP to SITL's UART1 TCP port. Runs in real time: SITL's clock follows
+    the packets' pace, so the bridge paces each state packet against the wall clock itself
+    (sim time trailing wall time by ``trail_s``); see docs/betaflight-sitl.md."""
 
     measures_imu = True
-    realtime = True
+    realtime = False  # the bridge paces; a second pacer would only see its trail as lateness
 
-    def __init__(self, params: Params, host: str, world: World) -> None:
+    def __init__(self, params: Params, host: str, world: World, ports: dict[str, int]) -> None:
         from sim_bridge.betaflight import BetaflightSitl
         from sim_bridge.links import open_link
 
-        self.sitl = BetaflightSitl(host)
+        self.sitl = BetaflightSitl(host, **ports)
         self.world = world
         try:
             self.uart = open_link(self.sitl.msp_url, baud=params["fc.baud"])
@@ -275,7 +277,8 @@ class _SitlFc:
     def metrics(self) -> dict[str, Any]:
         st = self.sitl.stats()
         return {"sitl_reply_fraction": st.get("reply_fraction"),
-                "sitl_latency_median_s": st.get("latency_median_s")}  # fmt: skip
+                "sitl_latency_median_s": st.get("latency_median_s"),
+                "sitl_clock_ratio_mean": st.get("clock_ratio_mean")}  # fmt: skip
 
     def close(self) -> None:
         self.uart.close()
@@ -295,7 +298,7 @@ def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, w
             return _PtyFc(params, clock, config.seed, config.announce)
         return _VirtualFc(params, clock, config.seed)
     if config.fc == "betaflight-sitl":
-        return _SitlFc(params, config.sitl_host, world)
+        return _SitlFc(params, config.sitl_host, world, config.sitl_ports)
     raise ValueError(f"flight controller {config.fc!r}: choose {', '.join(FC_MODES)}")
 
 
