@@ -7,8 +7,8 @@ request budget, the throttle curve).
 
 Start-up (``identify``): one request at a time, each answered before the next, resent after
 ``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS, MSP_MODE_RANGES,
-MSP_RX_MAP, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and range of ARM and
-ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
+MSP_RX_MAP, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and range of
+ARM and ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
 flag count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC.
 
 Running (``run``), every link tick (``sched.link_hz``, 50 Hz): one MSP_SET_RAW_RC with

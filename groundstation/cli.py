@@ -2,22 +2,68 @@
 
 Subcommands:
   keygen   write a new fleet key file
+  send     send one command to a drone or to all, and report each drone's answer
+  status   listen for a moment and print the fleet table
 
-The console, ``send``, ``status`` and the MAVLink gateway join as their issue lands.
-Errors are one line on stderr: exit 2 for a bad command line, 1 for a failed job.
+The console and the MAVLink gateway join as their issue lands.
+Errors are one line on stderr: exit 2 for a bad command line, 1 for a failed job (``send``:
+also when any drone refused or did not answer). ``send`` and ``status`` append to the fleet
+log (``--log``, default ``corequad-fleet.jsonl`` in the working directory).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import sys
+import time
 from collections.abc import Sequence
 from importlib import metadata
+from typing import Any
 
+from firmware_ref.params import PARAMS
+from groundstation.fleet import (
+    ACKED,
+    BROADCAST_TO_ALL,
+    DEFAULT_TIMEOUT_S,
+    CommandHandle,
+    Fleet,
+    FleetEvent,
+    choose_epoch,
+    reserve_epoch,
+)
+from groundstation.link import (
+    DEFAULT_BAUD,
+    DEFAULT_PORT,
+    GroundStation,
+    LinkError,
+    LinkEvent,
+    RelayLink,
+)
+from groundstation.log import DEFAULT_LOG_PATH, FleetLog
 from protocol import fleet
 
 PROG = "corequad-gs"
+DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default  # the drone's own default (§4.2.6)
+DEFAULT_LISTEN_S = 1.2  # "--drone all": hear every drone (10 Hz telemetry, 1 Hz heartbeat)
+DEFAULT_STATUS_WAIT_S = 1.5
+INSECURE_STATE_FILE = "corequad-gs-insecure.epoch"  # --insecure without --state: in the cwd
+# Defaults of the options that both "send" and its command accept (see _link_options)
+_DEFAULTS: dict[str, Any] = {
+    "drone": "all",
+    "port": DEFAULT_PORT,
+    "baud": DEFAULT_BAUD,
+    "timeout": DEFAULT_TIMEOUT_S,
+    "listen": DEFAULT_LISTEN_S,
+    "key": None,
+    "insecure": False,
+    "state": None,
+    "log": DEFAULT_LOG_PATH,
+    "json": False,
+    "wait": DEFAULT_STATUS_WAIT_S,
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -32,6 +78,148 @@ def package_version() -> str:
         return metadata.version("corequad")
     except metadata.PackageNotFoundError:
         return "0+unknown"
+
+
+def _version_tuple() -> tuple[int, int, int]:
+    parts = package_version().split("+")[0].split(".")
+    try:
+        numbers = [int(p) for p in parts[:3]]
+    except ValueError:
+        return (0, 0, 0)
+    numbers += [0] * (3 - len(numbers))
+    return (numbers[0] & 0xFF, numbers[1] & 0xFF, numbers[2] & 0xFF)
+
+
+# -- argument types ---------------------------------------------------------------------
+
+
+def _number(text: str, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{what}: expected a finite number, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    value = _number(text, "seconds")
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return value
+
+
+def _seconds_or_zero(text: str) -> float:
+    value = _number(text, "seconds")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {text!r}")
+    return value
+
+
+def _drones(text: str) -> str | list[int]:
+    if text.strip().lower() == "all":
+        return "all"
+    ids = []
+    for part in text.split(","):
+        try:
+            value = int(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a drone id 1..254, ids like 1,3 or 'all', got {text!r}"
+            ) from None
+        if not 1 <= value <= 254:
+            raise argparse.ArgumentTypeError(f"a drone id is 1..254, got {value}")
+        ids.append(value)
+    return sorted(set(ids))
+
+
+def _baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive baud rate, got {text!r}")
+    return value
+
+
+def _metres(text: str) -> float:
+    return _number(text, "metres")
+
+
+# -- the parser -------------------------------------------------------------------------
+
+
+def _link_options(*, with_send: bool, with_status: bool) -> argparse.ArgumentParser:
+    """Options shared by send, its commands and status. Defaults are SUPPRESS so that an
+    option given before a send command survives the command's parser; _DEFAULTS fills in."""
+    common = argparse.ArgumentParser(add_help=False)
+    S = argparse.SUPPRESS
+    common.add_argument(
+        "--port",
+        default=S,
+        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
+        f"(default {DEFAULT_PORT})",
+    )
+    common.add_argument(
+        "--baud", type=_baud, default=S, help=f"serial baud rate (default {DEFAULT_BAUD})"
+    )
+    keys = common.add_mutually_exclusive_group()
+    keys.add_argument("--key", metavar="FILE", default=S, help="the fleet key file (keygen)")
+    keys.add_argument(
+        "--insecure",
+        action="store_true",
+        default=S,
+        help="use the published all-zero key: bench tests only, anyone can command the fleet",
+    )
+    common.add_argument(
+        "--state",
+        metavar="FILE",
+        default=S,
+        help="where the ground station's epoch is kept (default: the key file + .epoch; "
+        f"with --insecure {INSECURE_STATE_FILE})",
+    )
+    common.add_argument(
+        "--log",
+        metavar="FILE",
+        default=S,
+        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
+    )
+    common.add_argument("--json", action="store_true", default=S, help="print JSON")
+    if with_send:
+        common.add_argument(
+            "--drone",
+            type=_drones,
+            default=S,
+            metavar="N|all",
+            help="a drone id, ids like 1,3, or all (default all: the drones heard first)",
+        )
+        common.add_argument(
+            "--timeout",
+            metavar="S",
+            type=_seconds,
+            default=S,
+            help=f"seconds until a drone without an ACK counts as no answer "
+            f"(default {DEFAULT_TIMEOUT_S:g})",
+        )
+        common.add_argument(
+            "--listen",
+            metavar="S",
+            type=_seconds_or_zero,
+            default=S,
+            help=f"with --drone all: seconds to hear the fleet first (default "
+            f"{DEFAULT_LISTEN_S:g}; ABORT and LAND are broadcast at once)",
+        )
+    if with_status:
+        common.add_argument(
+            "--wait",
+            metavar="S",
+            type=_seconds,
+            default=S,
+            help=f"seconds to listen (default {DEFAULT_STATUS_WAIT_S:g})",
+        )
+    return common
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,11 +240,70 @@ def build_parser() -> argparse.ArgumentParser:
     keygen.add_argument("--out", required=True, metavar="FILE", help="key file to write")
     keygen.add_argument("--force", action="store_true", help="replace an existing FILE")
     keygen.set_defaults(func=cmd_keygen)
+
+    send_common = _link_options(with_send=True, with_status=False)
+    send = sub.add_parser(
+        "send",
+        parents=[send_common],
+        help="send a command and report each drone's answer",
+        description=(
+            "Send one command through the ground ESP32 and wait for every drone's ACK "
+            "(retrying with back-off until --timeout). Prints one line per drone; exits 1 if "
+            "any drone refused or did not answer. To all: TAKEOFF, GOTO, ARM, DISARM go to "
+            "each drone heard during --listen; ABORT and LAND are broadcast at once and then "
+            "tracked per drone."
+        ),
+    )
+    actions = send.add_subparsers(dest="action", metavar="ACTION", required=True)
+    takeoff = actions.add_parser(
+        "takeoff", parents=[send_common], help="climb to --alt above home, then hold"
+    )
+    takeoff.add_argument(
+        "--alt",
+        type=_metres,
+        default=DEFAULT_TAKEOFF_ALT_M,
+        metavar="M",
+        help=f"metres above home (default {DEFAULT_TAKEOFF_ALT_M:g})",
+    )
+    actions.add_parser("land", parents=[send_common], help="land here, then disarm")
+    actions.add_parser("abort", parents=[send_common], help="emergency landing, now")
+    goto = actions.add_parser(
+        "goto", parents=[send_common], help="fly to a NED point of the drone's home frame"
+    )
+    goto.add_argument("north", type=_metres, metavar="N", help="metres north of home")
+    goto.add_argument("east", type=_metres, metavar="E", help="metres east of home")
+    goto.add_argument("down", type=_metres, metavar="D", help="metres down (negative = above)")
+    goto.add_argument(
+        "--yaw", type=_metres, metavar="DEG", help="heading −180…180° (default: keep)"
+    )
+    goto.add_argument(
+        "--speed", type=_metres, metavar="M/S", help="speed (default: the drone's own)"
+    )
+    actions.add_parser("arm", parents=[send_common], help="arm on the ground")
+    actions.add_parser("disarm", parents=[send_common], help="disarm (refused in flight)")
+    actions.add_parser("ping", parents=[send_common], help="ask for an ACK (round trip)")
+    send.set_defaults(func=cmd_send)
+
+    status = sub.add_parser(
+        "status",
+        parents=[_link_options(with_send=False, with_status=True)],
+        help="listen for telemetry and print the fleet table",
+        description=(
+            "Listen for --wait seconds and print the fleet table once (--json: a list of "
+            "objects with id, mode, altitude_m, position_ned_m, battery_v, gnss_fix, "
+            "link_quality, last_heard_s and more)."
+        ),
+    )
+    status.set_defaults(func=cmd_status)
     return parser
 
 
 class JobError(Exception):
     """A job failed for a reason the user can act on; printed as one line, exit 1."""
+
+
+class UsageError(Exception):
+    """A bad command line found after parsing; printed as one line, exit 2."""
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
@@ -75,15 +322,284 @@ def cmd_keygen(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- send and status ----------------------------------------------------------------------
+
+
+def _opt(args: argparse.Namespace, name: str) -> Any:
+    return getattr(args, name, _DEFAULTS[name])
+
+
+def _warn(message: str) -> None:
+    print(f"{PROG}: warning: {message}", file=sys.stderr)
+
+
+def _load_key(args: argparse.Namespace) -> fleet.FleetKey:
+    key_path, insecure = _opt(args, "key"), _opt(args, "insecure")
+    if key_path is not None and insecure:
+        raise UsageError("--key and --insecure exclude each other")
+    if insecure:
+        _warn("--insecure: the published all-zero fleet key; anyone can command this fleet")
+        return fleet.FleetKey.insecure()
+    if key_path is None:
+        raise UsageError(
+            "a fleet key is required: --key FILE (corequad-gs keygen), or --insecure for "
+            "the published bench key"
+        )
+    try:
+        with open(key_path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError as exc:
+        raise JobError(f"cannot read key file {key_path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise JobError(f"key file {key_path}: not a text file") from None
+    try:
+        return fleet.parse_key_file(text)
+    except ValueError as exc:
+        raise JobError(f"{key_path}: {exc}") from None
+
+
+def _epoch(args: argparse.Namespace) -> int:
+    state = _opt(args, "state")
+    if state is None:
+        key_path = _opt(args, "key")
+        state = f"{key_path}.epoch" if key_path is not None else INSECURE_STATE_FILE
+    try:
+        return reserve_epoch(state, time.time())
+    except (OSError, ValueError) as exc:
+        _warn(f"epoch state {state}: {exc}; using the clock alone")
+        return choose_epoch(None, time.time())
+
+
+class _Session:
+    """The key, epoch, log, link and fleet of one send/status run."""
+
+    def __init__(self, args: argparse.Namespace, name: str) -> None:
+        self.key = _load_key(args)
+        log_path = _opt(args, "log")
+        try:
+            self.log = FleetLog(log_path)
+        except OSError as exc:
+            raise JobError(f"cannot open fleet log {log_path}: {exc.strerror or exc}") from None
+        epoch = _epoch(args)
+        self.fleet = Fleet(self.key, epoch=epoch, firmware=_version_tuple())
+        self.port = _opt(args, "port")
+        link = RelayLink(self.port, baudrate=_opt(args, "baud"))
+        self.gs = GroundStation(link, self.fleet, self.log)
+        self.gs.add_listener(self._tell)
+        self.log.write(
+            "session_start",
+            cli=name,
+            argv=sys.argv[1:],
+            port=self.port,
+            epoch=epoch,
+            fleet_id=f"0x{self.key.fleet_id:08x}",
+            insecure=self.key.is_insecure,
+            version=package_version(),
+        )
+        try:
+            self.gs.open()
+        except LinkError as exc:
+            self.close(1)
+            raise JobError(str(exc)) from None
+
+    @staticmethod
+    def _tell(event: FleetEvent | LinkEvent) -> None:
+        """Warnings the operator must see now (results are printed at the end)."""
+        if isinstance(event, LinkEvent):
+            if event.kind in ("link_lost", "link_reconnect_failed"):
+                _warn(event.message)
+            return
+        if event.kind in ("drone_reboot", "relay_boot") or (
+            event.kind in ("relay_status", "relay_log") and event.level in ("warning", "error")
+        ):
+            _warn(event.message)
+
+    def close(self, code: int) -> None:
+        self.gs.flush()
+        self.log.write("session_end", exit=code, rejects=dict(self.fleet.rejects))
+        self.gs.close()
+
+
+def _build_command(args: argparse.Namespace) -> fleet.Command:
+    try:
+        if args.action == "takeoff":
+            if not args.alt > 0:
+                raise ValueError(f"--alt: must be above 0 m, got {args.alt:g}")
+            return fleet.Command.takeoff(round(args.alt * 1000))
+        if args.action == "goto":
+            yaw = fleet.YAW_KEEP if args.yaw is None else round(args.yaw * 100)
+            if args.yaw is not None and not -18000 <= yaw <= 18000:
+                raise ValueError(f"--yaw: must be -180..180 degrees, got {args.yaw:g}")
+            speed = 0 if args.speed is None else round(args.speed * 1000)
+            if args.speed is not None and not 0 < speed <= 0xFFFF:
+                raise ValueError(
+                    f"--speed: must be above 0 and at most 65.5 m/s, got {args.speed:g}"
+                )
+            return fleet.Command.goto(
+                round(args.north * 1000),
+                round(args.east * 1000),
+                round(args.down * 1000),
+                yaw_cdeg=yaw,
+                speed_mm_s=speed,
+            )
+        return {
+            "land": fleet.Command.land,
+            "abort": fleet.Command.abort,
+            "arm": fleet.Command.arm,
+            "disarm": fleet.Command.disarm,
+            "ping": fleet.Command.ping,
+        }[args.action]()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_send(args: argparse.Namespace) -> int:
+    cmd = _build_command(args)
+    drones = _opt(args, "drone")
+    timeout, listen = _opt(args, "timeout"), _opt(args, "listen")
+    session = _Session(args, "send")
+    gs, code = session.gs, 1
+    try:
+        to_all = drones == "all"
+        broadcast = to_all and cmd.command in BROADCAST_TO_ALL
+        if to_all and not broadcast:
+            gs.run_for(listen)  # "all" = every drone heard meanwhile
+            if not session.fleet.drones:
+                raise JobError(f"no drones heard on {session.port} in {listen:g} s")
+        started = gs.clock()
+        handle = gs.command(cmd, drones, timeout=timeout)
+
+        def finished() -> bool:
+            if broadcast and gs.clock() - started < listen:
+                return False  # keep adopting drones that answer the broadcast
+            return handle.done
+
+        gs.run_until(finished, timeout + listen + 1.0)
+        code = _report(handle, _opt(args, "json"))
+        return code
+    finally:
+        session.close(code)
+
+
+def _report(handle: CommandHandle, as_json: bool) -> int:
+    results = handle.results
+    if as_json:
+        print(json.dumps(handle.as_dict()))
+    else:
+        for drone, result in results.items():
+            print(f"drone {drone}: {result.describe()}")
+    if not results:
+        raise JobError(f"{handle.name}: no drone answered")
+    if handle.ok:
+        return 0
+    refused = handle.refused()
+    silent = [d for d, r in results.items() if r.status != ACKED]
+    parts = []
+    if refused:
+        parts.append(f"refused by {_ids(refused)}")
+    if silent:
+        parts.append(f"no answer from {_ids(silent)}")
+    print(f"{PROG}: error: {handle.name}: {', '.join(parts)}", file=sys.stderr)
+    return 1
+
+
+def _ids(ids: list[int]) -> str:
+    return ("drone " if len(ids) == 1 else "drones ") + ", ".join(map(str, ids))
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    session = _Session(args, "status")
+    code = 1
+    try:
+        session.gs.run_for(_opt(args, "wait"))
+        table = session.fleet.table()
+        session.log.write("fleet_table", drones=table)
+        if _opt(args, "json"):
+            print(json.dumps(table))
+        else:
+            print(format_table(table))
+            relay = session.fleet.relay
+            if relay is not None:
+                mac = ":".join(f"{b:02x}" for b in relay.mac)
+                print(
+                    f"relay {mac}, channel {relay.channel}, firmware "
+                    f"{relay.fw_major}.{relay.fw_minor}.{relay.fw_patch}"
+                )
+            rejects = {r: n for r, n in session.fleet.rejects.items() if n}
+            if rejects:
+                print("rejected: " + ", ".join(f"{r} {n}" for r, n in rejects.items()))
+        code = 0
+        return code
+    finally:
+        session.close(code)
+
+
+_COLUMNS = (  # title, key, format; MODE, FIX and HEALTH are left-aligned
+    ("ID", "id", "{}"),
+    ("MODE", "mode", "{}"),
+    ("ALT m", "altitude_m", "{:.2f}"),
+    ("N m", "n", "{:.2f}"),
+    ("E m", "e", "{:.2f}"),
+    ("D m", "d", "{:.2f}"),
+    ("BATT V", "battery_v", "{:.2f}"),
+    ("FIX", "fix", "{}"),
+    ("SATS", "satellites", "{}"),
+    ("LINK%", "link_quality", "{}"),
+    ("RSSI", "rssi_dbm", "{}"),
+    ("HEARD s", "last_heard_s", "{:.1f}"),
+    ("HEALTH", "health", "{}"),
+)
+_LEFT = {"mode", "fix", "health"}
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """The fleet table (rows of :meth:`Fleet.table`) as text, one drone a line; '-' for
+    what is not known yet."""
+    cells = [[title for title, _, _ in _COLUMNS]]
+    for row in rows:
+        pos = row.get("position_ned_m") or [None, None, None]
+        fix = row.get("gnss_fix")
+        health = ",".join(row.get("health") or []) or "ok"
+        values = {
+            **row,
+            "n": pos[0],
+            "e": pos[1],
+            "d": pos[2],
+            "fix": None if fix is None else fleet.GNSS_FIX_NAMES.get(fix, str(fix)),
+            "health": health + (" (silent)" if row.get("silent") else ""),
+        }
+        cells.append(
+            [
+                "-" if values.get(key) is None else fmt.format(values[key])
+                for _, key, fmt in _COLUMNS
+            ]
+        )
+    widths = [max(len(line[i]) for line in cells) for i in range(len(_COLUMNS))]
+    lines = [
+        "  ".join(
+            text.ljust(width) if key in _LEFT else text.rjust(width)
+            for text, width, (_, key, _) in zip(line, widths, _COLUMNS, strict=True)
+        ).rstrip()
+        for line in cells
+    ]
+    if not rows:
+        lines.append("(no drones heard)")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except UsageError as exc:
+        parser.exit(2, f"{PROG}: error: {exc}\n")
     except JobError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
+    return 1  # unreachable: parser.exit raises
 
 
 if __name__ == "__main__":

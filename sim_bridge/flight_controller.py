@@ -1,4 +1,5 @@
-"""The virtual GepRC STABLE F411 running Betaflight, behind a UART that speaks MSP.
+"""The virtual GepRC STABLE F411 running Betaflight, behind a UART that speaks MSP (or, as
+an FC with a MAVLink receiver, MAVLink).
 
 The ESP32's FC link (``firmware_ref.fc_link``) talks to this object exactly as it would to
 the real board: MSP v1/v2 frames over a serial line. The contract between the two is
@@ -28,6 +29,21 @@ What is modelled
   begin no frame are dropped at once. A client sending more requests per second than the
   task rate sees its replies, and the effect of its RC frames, drift later and later until
   the buffer overflows and frames break (``bad_frames``).
+- **MAVLink mode** (``F411Config(protocol="mavlink")``): the same board as an FC that speaks
+  MAVLink 2 (INAV, ArduPilot) instead of MSP, through ``protocol.mavlink`` (pymavlink).
+  RC_CHANNELS_OVERRIDE is the receiver (raw channels in the RX map's order, AETR): taken
+  only from system ``mav_gcs_system_id`` (255, ArduPilot's SYSID_MYGCS rule; others are
+  counted in ``overrides_refused``) and addressed to this system and component (or 0);
+  "ignore" keeps a channel's last value, "release" leaves it without one. Each serial task
+  run handles every complete frame waiting (a MAVLink FC parses its whole buffer), the RX
+  buffer limit as with MSP; nothing is answered. Streamed from the FC's own state, each at
+  its rate from boot: HEARTBEAT 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_GENERIC; base_mode
+  MANUAL_INPUT, + SAFETY_ARMED armed, + STABILIZE_ENABLED in ANGLE; system_status STANDBY,
+  ACTIVE armed, CRITICAL in a stage-2 failsafe), ATTITUDE 50 Hz (the estimate in rad, the
+  chip's rates), SCALED_IMU 50 Hz (the specific force in FRD in mG: level reads zacc =
+  −1000, as ArduPilot; rates in mrad/s; int16), SYS_STATUS 2 Hz (gyro and accelerometer
+  present and healthy, the battery in mV and cA). Arming, RX loss and the failsafe are the
+  MSP model's: overrides stopping is RX loss.
 - **Receiver and sticks.** ``rcData`` in internal order (R, P, Y, T, AUX1…) through the RX
   map (AETR default); before the first frame sticks 1500, throttle 885 (``rx_min_usec``),
   aux 1500. A frame is valid when its four flight channels are within 885..2115 µs; an aux
@@ -98,6 +114,16 @@ Simplifications against real Betaflight
   UART's baud rate paces it; Betaflight drops a reply that does not fit its TX buffer).
   The serial task runs ``msp_rate_hz`` times per second, several times in one tick when
   that rate exceeds the tick rate.
+- MAVLink: a Betaflight-like FC behind a MAVLink receiver (its arming rules, modes and
+  failsafe, not ArduPilot's or INAV's: no MAV_CMD_COMPONENT_ARM_DISARM, no flight-mode
+  channel, no RC_OVERRIDE_TIME fallback to a radio); only the messages above, no
+  parameters, missions or stream-rate requests; the streams are phase-locked to the
+  simulation clock (a real FC's crystal drifts against the ESP32's).
+- Per-tick cost: :meth:`VirtualF411.step` is written as one method with the per-tick
+  constants precomputed, rcData and what follows from it (box states, stick setpoints, the
+  collective) recomputed only when an RC frame or the failsafe's hold changes it, and the
+  IMU noise drawn a block at a time; the outputs are bit for bit those of the stage-by-stage
+  form (``tests/test_flight_controller.py`` keeps a 20 s closed-loop digest).
 - Boxes: a fixed active set (:data:`F411_BOXES`); only ARM and ANGLE have ranges, no
   MSP_SET_MODE_RANGE / MSP_SET_RX_MAP / MSP_SET_MOTOR / MSP_SET_ARMING_DISABLED.
 """
@@ -111,18 +137,27 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
 from firmware_ref import fixed as fx
 from firmware_ref.control import AttitudeController, RateController
 from firmware_ref.estimation import make_attitude_estimator
 from firmware_ref.mixer import mix
 from firmware_ref.params import Params
 from protocol import msp
+from protocol.mavlink import MavlinkCodec, RcOverride, rc_override_channels
+from protocol.mavlink import attitude as mav_attitude
+from protocol.mavlink import heartbeat as mav_heartbeat
+from protocol.mavlink import scaled_imu as mav_scaled_imu
+from protocol.mavlink import sys_status as mav_sys_status
 from protocol.msp import MspFrame, MspParser, encode_error, encode_payload, encode_response
 from protocol.stream import UNKNOWN_START
 from sim_bridge.sensing import GaussianStream, NoisySensors
 
 __all__ = [
     "F411_BOXES",
+    "PROTOCOLS",
     "VARIANTS",
     "F411Config",
     "Mpu6000",
@@ -135,6 +170,7 @@ __all__ = [
 _Q = 65536.0
 _F = 1.0 / 65536
 _DEG = math.pi / 180.0
+_floor = math.floor
 
 # -- Betaflight constants -----------------------------------------------------------------
 
@@ -230,6 +266,9 @@ VARIANTS: dict[str, Variant] = {
 }
 """The firmware generations :class:`VirtualF411` can present (``F411Config.variant``)."""
 
+PROTOCOLS = ("msp", "mavlink")
+"""What the virtual F411 speaks on its UART (``F411Config.protocol``)."""
+
 
 @dataclass(frozen=True)
 class F411Config:
@@ -238,7 +277,9 @@ class F411Config:
     ``mode_ranges`` are (permanent box id, aux channel index, start µs, end µs), the range
     active for start ≤ value < end (µs on the 25 µs step grid, 900..2100).
     ``attitude_tau_s``: the complementary filter's accelerometer time constant (None keeps
-    ``est.comp_alpha`` of the parameters).
+    ``est.comp_alpha`` of the parameters). ``protocol`` is ``"msp"`` or ``"mavlink"``; the
+    ``mav_*`` fields set the MAVLink mode's identity, the one GCS system whose
+    RC_CHANNELS_OVERRIDE it takes (None: any) and its stream rates (Hz).
     """
 
     variant: str = "4.5"
@@ -268,12 +309,32 @@ class F411Config:
     rcmap: tuple[int, ...] = msp.DEFAULT_RCMAP  # AETR1234
     mode_ranges: tuple[tuple[int, int, int, int], ...] = ((0, 0, 1700, 2100), (1, 1, 1700, 2100))
     boxes: tuple[int, ...] = F411_BOXES
+    # the serial protocol: "msp" (Betaflight's MSP server) or "mavlink" (see the module doc)
+    protocol: str = "msp"
+    mav_system_id: int = 1  # SYSID_THISMAV
+    mav_component_id: int = 1  # MAV_COMP_ID_AUTOPILOT1
+    mav_gcs_system_id: int | None = 255  # SYSID_MYGCS: overrides from it only (None: any)
+    mav_heartbeat_hz: float = 1.0
+    mav_attitude_hz: float = 50.0
+    mav_imu_hz: float = 50.0  # SCALED_IMU
+    mav_sys_status_hz: float = 2.0
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"F411 variant {self.variant!r}: choose from {', '.join(VARIANTS)}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(
+                f"F411 config protocol: {self.protocol!r}; choose from {', '.join(PROTOCOLS)}"
+            )
+        ids = [("mav_system_id", self.mav_system_id), ("mav_component_id", self.mav_component_id)]
+        if self.mav_gcs_system_id is not None:
+            ids.append(("mav_gcs_system_id", self.mav_gcs_system_id))
+        for name, v in ids:
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ValueError(f"F411 config {name}: {v!r} is not a MAVLink id 1..255")
         positive = ("msp_rate_hz", "angle_limit_deg", "yaw_rate_max_dps", "acro_rate_max_dps",
-                    "failsafe_delay_s", "landing_jolt_g")  # fmt: skip
+                    "failsafe_delay_s", "landing_jolt_g", "mav_heartbeat_hz", "mav_attitude_hz",
+                    "mav_imu_hz", "mav_sys_status_hz")  # fmt: skip
         non_negative = ("boot_grace_s", "failsafe_recovery_delay_s", "failsafe_off_delay_s",
                         "failsafe_throttle_low_delay_s", "imu_noise_scale")  # fmt: skip
         for name in positive + non_negative:
@@ -357,8 +418,7 @@ class SerialPort(Protocol):
 # -- the IMU --------------------------------------------------------------------------------
 
 
-def _clamp16(x: float) -> int:
-    v = math.floor(x + 0.5)
+def _sat16(v: int) -> int:
     return -32768 if v < -32768 else 32767 if v > 32767 else v
 
 
@@ -370,19 +430,29 @@ class Mpu6000:
     Betaflight's body frame (X forward, Y left, Z up): gyro = (p, −q, −r)·16.4 LSB per °/s,
     acc = (f_x, −f_y, −f_z)·2048 LSB/g. Noise amplitudes and delays are thesis table 4.1
     (``NoisySensors``); amplitude = 2σ, times ``noise_scale``.
+
+    The noise is the sequence ``GaussianStream(seed).three()`` gives when drawn gyro, acc,
+    gyro, acc…, prepared a block at a time: blocks of ``GaussianStream.BLOCK`` standard
+    normal samples, each block's last ``BLOCK % 3`` samples dropped (``three`` refills when
+    fewer than three are left), then scaled by σ in numpy (the same IEEE products as the
+    per-sample ``σ·n``).
     """
 
     GYRO_LSB_PER_DPS = 16.4
     ACC_LSB_PER_G = 2048
     STANDARD_GRAVITY = 9.80665  # m/s² per g of the chip's scale
 
-    __slots__ = ("_acc_line", "_gyro_line", "_k_acc", "_k_gyro", "_noise", "_sa", "_sg", "acc",
-                 "gyro")  # fmt: skip
+    __slots__ = ("_acc_line", "_carry", "_gyro_line", "_i", "_k_acc", "_k_gyro", "_noise",
+                 "_rng", "_sigma", "acc", "gyro")  # fmt: skip
 
     def __init__(self, seed: int = 0, noise_scale: float = 1.0, tick_us: int = 1000) -> None:
-        self._noise = GaussianStream(seed)
-        self._sg = 0.5 * noise_scale * NoisySensors.GYRO_AMPLITUDE
-        self._sa = 0.5 * noise_scale * NoisySensors.ACC_AMPLITUDE
+        self._rng = np.random.default_rng(seed)  # GaussianStream(seed)'s generator
+        sg = 0.5 * noise_scale * NoisySensors.GYRO_AMPLITUDE
+        sa = 0.5 * noise_scale * NoisySensors.ACC_AMPLITUDE
+        self._sigma = np.array([sg, sg, sg, sa, sa, sa])
+        self._noise: list[float] = []  # σ·n, six a sample: gyro x y z, acc x y z
+        self._i = 0
+        self._carry = np.empty(0)  # a gyro triplet left over from the last block
         gyro_delay = round(NoisySensors.GYRO_DELAY_MS * 1000 / tick_us)
         acc_delay = round(NoisySensors.ACC_DELAY_MS * 1000 / tick_us)
         self._gyro_line: deque[Sequence[float]] = deque(maxlen=gyro_delay + 1)
@@ -391,6 +461,14 @@ class Mpu6000:
         self._k_acc = self.ACC_LSB_PER_G / self.STANDARD_GRAVITY
         self.gyro = (0, 0, 0)
         self.acc = (0, 0, self.ACC_LSB_PER_G)
+
+    def _refill(self) -> list[float]:
+        block = GaussianStream.BLOCK
+        draws = np.concatenate((self._carry, self._rng.standard_normal(block)[: block - block % 3]))
+        whole = len(draws) // 6 * 6
+        self._carry = draws[whole:]
+        self._noise = (draws[:whole].reshape(-1, 6) * self._sigma).ravel().tolist()
+        return self._noise
 
     def sample(self, rates: Sequence[float], specific_force: Sequence[float]) -> None:
         """One reading from the truth of this tick (the chip returns the delayed one)."""
@@ -402,15 +480,27 @@ class Mpu6000:
         gl.append(rates)
         al.append(specific_force)
         p, q, r = gl[0]
-        n1, n2, n3 = self._noise.three()
-        sg, k = self._sg, self._k_gyro
-        self.gyro = (_clamp16((p + sg * n1) * k), _clamp16(-(q + sg * n2) * k),
-                     _clamp16(-(r + sg * n3) * k))  # fmt: skip
         fx_, fy, fz = al[0]
-        n1, n2, n3 = self._noise.three()
-        sa, k = self._sa, self._k_acc
-        self.acc = (_clamp16((fx_ + sa * n1) * k), _clamp16(-(fy + sa * n2) * k),
-                    _clamp16(-(fz + sa * n3) * k))  # fmt: skip
+        nz, i = self._noise, self._i
+        if i == len(nz):
+            nz, i = self._refill(), 0
+        self._i = i + 6
+        floor, k = _floor, self._k_gyro
+        g0 = floor((p + nz[i]) * k + 0.5)
+        g1 = floor(-(q + nz[i + 1]) * k + 0.5)
+        g2 = floor(-(r + nz[i + 2]) * k + 0.5)
+        k = self._k_acc
+        a0 = floor((fx_ + nz[i + 3]) * k + 0.5)
+        a1 = floor(-(fy + nz[i + 4]) * k + 0.5)
+        a2 = floor(-(fz + nz[i + 5]) * k + 0.5)
+        if -32768 <= g0 <= 32767 and -32768 <= g1 <= 32767 and -32768 <= g2 <= 32767:
+            self.gyro = (g0, g1, g2)
+        else:
+            self.gyro = (_sat16(g0), _sat16(g1), _sat16(g2))
+        if -32768 <= a0 <= 32767 and -32768 <= a1 <= 32767 and -32768 <= a2 <= 32767:
+            self.acc = (a0, a1, a2)
+        else:
+            self.acc = (_sat16(a0), _sat16(a1), _sat16(a2))
 
 
 # Q16 FRD from the chip's LSB (FLU): rad/s per LSB and m/s² per LSB, times 2^16
@@ -421,6 +511,48 @@ _ACC_Q16 = Mpu6000.STANDARD_GRAVITY / Mpu6000.ACC_LSB_PER_G * _Q
 IDLE = "IDLE"
 LANDING = "LANDING"
 RX_LOSS_MONITORING = "RX_LOSS_MONITORING"
+
+# what the failsafe does to the sticks of the last valid frame
+_RC_LIVE = 0
+_RC_STAGE1 = 1  # sticks centred, throttle and aux held
+_RC_LANDING = 2  # sticks centred, the failsafe throttle
+
+_MOTORS_OFF = (0.0, 0.0, 0.0, 0.0)
+_I32_MIN = fx.INT32_MIN
+_I32_MAX = fx.INT32_MAX
+
+
+def _box_active(ranges: Sequence[tuple[int, int, int, int]], rc: Sequence[int]) -> bool:
+    """Whether any of a box's mode ranges holds its aux channel of ``rc`` (rcData)."""
+    for _, aux, start, end in ranges:
+        value = rc[NON_AUX_CHANNEL_COUNT + aux]
+        value = min(max(value, msp.CHANNEL_RANGE_MIN), msp.CHANNEL_RANGE_MAX - 1)
+        if start <= value < end:
+            return True
+    return False
+
+
+def _stick(us: int) -> float:
+    """A stick's deflection in [−1, 1] from its µs."""
+    d = (us - PWM_RANGE_MIDDLE) / 500.0
+    return -1.0 if d < -1.0 else 1.0 if d > 1.0 else d
+
+
+def _msp_size(frame: MspFrame) -> int:
+    return len(frame.raw)
+
+
+def _mavlink_size(msg: Any) -> int:
+    return len(msg.get_msgbuf())
+
+
+def _clamp_round(x: float, lo: int, hi: int) -> int:
+    v = round(x) if math.isfinite(x) else 0
+    return lo if v < lo else hi if v > hi else v
+
+
+def _int16(x: float) -> int:
+    return _clamp_round(x, -32768, 32767)
 
 
 class VirtualF411:
@@ -458,6 +590,8 @@ class VirtualF411:
         self.rate_loop = RateController(params, tick_us)
         self._idle_q = fx.from_float(cfg.motor_idle)
         self._span_q = fx.ONE - self._idle_q
+        self._motors_idle = (self._idle_q * _F,) * 4
+        self._angle_every = cfg.angle_every
         self._cos_small = math.cos(cfg.small_angle_deg * _DEG)
         self._angle_limit = cfg.angle_limit_deg * _DEG
         self._yaw_rate_max = cfg.yaw_rate_max_dps * _DEG
@@ -466,6 +600,15 @@ class VirtualF411:
         self._angle_ranges = [r for r in cfg.mode_ranges if r[0] == msp.BOX_IDS["ANGLE"]]
         self._box_bit = {box: 1 << i for i, box in enumerate(cfg.boxes)}
         self._serial_period_us = 1e6 / cfg.msp_rate_hz
+        # per-tick constants (the same float products the rules are written with)
+        self._rx_loss_us = cfg.rx_loss_ms * 1000
+        self._fs_delay_us = cfg.failsafe_delay_s * 1e6
+        self._recovery_us = cfg.failsafe_recovery_delay_s * 1e6
+        self._throttle_low_delay_us = cfg.failsafe_throttle_low_delay_s * 1e6
+        self._boot_grace_us = cfg.boot_grace_s * 1e6
+        self._acc_k = _ACC_Q16 / cfg.angle_every  # the estimator's input: mean acc, Q16
+        self._rate_updates = (self.rate_loop.roll.update, self.rate_loop.pitch.update,
+                              self.rate_loop.yaw.update)  # fmt: skip
         self._handlers = {
             msp.MSP_API_VERSION: self._api_version,
             msp.MSP_FC_VARIANT: self._fc_variant,
@@ -485,8 +628,26 @@ class VirtualF411:
             msp.MSP_SET_RAW_RC: self._set_raw_rc,
         }
         # serial port
-        self.parser = MspParser.for_flight_controller()
-        self._queue: deque[tuple[MspFrame, int]] = deque()  # complete frames, arrival µs
+        self.mav: MavlinkCodec | None = None
+        if cfg.protocol == "mavlink":
+            self.mav = MavlinkCodec(cfg.mav_system_id, cfg.mav_component_id)
+            self.parser: MspParser | MavlinkCodec = self.mav
+            self._frame_size = _mavlink_size
+            self._streams = [  # [next due µs, period µs, encoder]
+                [0.0, 1e6 / cfg.mav_heartbeat_hz, self._mav_heartbeat],
+                [0.0, 1e6 / cfg.mav_attitude_hz, self._mav_attitude],
+                [0.0, 1e6 / cfg.mav_imu_hz, self._mav_scaled_imu],
+                [0.0, 1e6 / cfg.mav_sys_status_hz, self._mav_sys_status],
+            ]
+            self._next_stream_us = 0.0
+            self.overrides_refused = 0  # from a system other than the GCS, or not for us
+            self.gcs_heartbeats = 0
+            self.mav_ignored = 0  # other messages (no reply: a real FC knows many more)
+        else:
+            self.parser = MspParser.for_flight_controller()
+            self._frame_size = _msp_size
+        self._acks: dict[tuple[int, int, int, bool], bytes] = {}
+        self._queue: deque[tuple[Any, int, int]] = deque()  # complete frames, arrival µs, bytes
         self._queued_bytes = 0
         self.commands_processed = 0
         self.errors_sent = 0
@@ -499,8 +660,10 @@ class VirtualF411:
         n = msp.MAX_SUPPORTED_RC_CHANNEL_COUNT
         self._raw = [PWM_RANGE_MIDDLE] * n
         self._raw[cfg.rcmap[THROTTLE]] = cfg.rx_min_us
-        self._rc_data = self._internal(self._raw)
-        self._rc_new = False
+        self._rc_new = False  # a valid frame processed since the last tick
+        # rcData and what follows from it alone, composed again only when the raw channels
+        # or the failsafe's hold on them change (see _compose_rc)
+        self._compose_rc(_RC_LIVE)
         # failsafe (failsafe.c state)
         self._valid_rx_at: int | None = None  # validRxDataReceivedAt
         self._rx_failed_at: int | None = None  # validRxDataFailedAt
@@ -525,12 +688,11 @@ class VirtualF411:
         self._acc_sum = [0, 0, 0]
         self._gyro_sum = [0, 0, 0]
         self._n_sum = 0
-        self._gyro_q = (0, 0, 0)
         self._rate_sp = (0, 0, 0)
-        self._setpoint = StickSetpoint(False, 0.0, 0.0, 0.0, 0.0)
-        self._motors_q = (0, 0, 0, 0)
-        self.motors = (0.0, 0.0, 0.0, 0.0)
-        self._battery = (0.0, 0.0, 0.0)
+        self._angle_clean = True  # the angle loop is as reset left it
+        self._loops_clean = True  # both loops too, and the rate setpoint zero
+        self.motors = _MOTORS_OFF
+        self._battery: Sequence[float] = (0.0, 0.0, 0.0)
 
     # -- the tick --------------------------------------------------------------------------
 
@@ -543,36 +705,154 @@ class VirtualF411:
     ) -> tuple[float, float, float, float]:
         """One tick at ``now_us``: IMU sample from the plant's body rates (rad/s, FRD) and
         specific force (m/s², FRD), the serial task when due, RX loss and failsafe, arming,
-        the cascade and the mixer. ``battery`` is (volts, amps, mAh drawn) for MSP_ANALOG.
-        Returns the motors' PWM ratios (m1..m4, thesis order, in [0, 1])."""
+        the cascade and the mixer (and, in MAVLink mode, the streams due). ``battery`` is
+        (volts, amps, mAh drawn) for MSP_ANALOG and SYS_STATUS. Returns the motors' PWM
+        ratios (m1..m4, thesis order, in [0, 1])."""
+        # One method on purpose: at 1 kHz in a Python SIL, the calls and attribute look-ups
+        # of a method per stage cost more than the arithmetic (see _compose_rc for what is
+        # cached between RC frames).
         if self._boot_us is None:
             self._boot_us = now_us
             self._next_serial_us = float(now_us)
         elif now_us < self._now_us:
             raise ValueError(f"time went back from {self._now_us} to {now_us} µs")
         self._now_us = now_us
-        self._battery = (float(battery[0]), float(battery[1]), float(battery[2]))
+        self._battery = battery  # read by MSP_ANALOG, within this call
         imu = self.imu
         imu.sample(rates_body, specific_force_body)
-        self._receive()
-        while now_us >= self._next_serial_us:
-            self._next_serial_us += self._serial_period_us
-            self._serial_task(now_us)
-        self._update_rx(now_us)
-        self._update_failsafe(now_us)
-        self._compose_rc()
-        self._update_arming(now_us)
-        self._estimate()
-        m = self._control()
-        self._ticks += 1
+        data = self.uart.read(4096)
+        if data:
+            self._receive(data)
+        if now_us >= self._next_serial_us:
+            while now_us >= self._next_serial_us:
+                self._next_serial_us += self._serial_period_us
+                if self.mav is None:
+                    self._serial_task(now_us)
+                else:
+                    self._mavlink_task()
+        if self.mav is not None and now_us >= self._next_stream_us:
+            self._mav_streams(now_us)
+
+        # rx.c and failsafe.c's link bookkeeping
+        valid_at = self._valid_rx_at
+        if self._rc_new:
+            self._valid_rx_data(now_us)
+            rx_signal = True
+        elif (
+            valid_at is not None
+            and now_us - valid_at <= self._rx_loss_us
+            and now_us - valid_at <= self._fs_delay_us
+        ):
+            rx_signal = True  # receiving: nothing to do
+        else:
+            rx_signal = self._rx_failing(now_us)
+
+        # the failsafe (its throttle-low test sees the previous tick's rcData)
+        if self._phase == IDLE:
+            if not self.armed:
+                self._throttle_low_until_us = 0
+            else:
+                if not self._thr_low:
+                    self._throttle_low_until_us = now_us + self._throttle_low_delay_us
+                if not self._link_up:
+                    self._failsafe_begins(now_us)
+        else:
+            self._update_failsafe(now_us)
+
+        # this tick's rcData: the last valid frame, with stage 1 or stage 2 applied
+        if self._phase == LANDING:
+            kind = _RC_LANDING
+        elif rx_signal or self._valid_rx_at is None:
+            kind = _RC_LIVE
+        else:
+            kind = _RC_STAGE1
+        if kind != self._rc_kind or self._rc_dirty:
+            self._compose_rc(kind)
+
+        # arming
+        if self.armed:
+            if not self._arm_box and rx_signal and not self._failsafe_active:
+                self._disarm()
+        else:
+            self._update_arming(now_us, rx_signal)
+        angle = self._angle_mode = self._angle_box or self._failsafe_active
+
+        # estimation: FLU chip axes to FRD, Q16; the estimator on the interval's mean
+        g, acc = imu.gyro, imu.acc
+        p = _floor(g[0] * _GYRO_Q16 + 0.5)
+        q = _floor(-g[1] * _GYRO_Q16 + 0.5)
+        r = _floor(-g[2] * _GYRO_Q16 + 0.5)
+        gs, acs = self._gyro_sum, self._acc_sum
+        gs[0] += p
+        gs[1] += q
+        gs[2] += r
+        acs[0] += acc[0]
+        acs[1] += -acc[1]
+        acs[2] += -acc[2]
+        n = self._n_sum = self._n_sum + 1
+        if n >= self._angle_every:
+            k = self._acc_k
+            self.estimator.update(
+                round(gs[0] / n), round(gs[1] / n), round(gs[2] / n),
+                _floor(acs[0] * k + 0.5), _floor(acs[1] * k + 0.5), _floor(acs[2] * k + 0.5),
+            )  # fmt: skip
+            gs[0] = gs[1] = gs[2] = acs[0] = acs[1] = acs[2] = 0
+            self._n_sum = 0
+
+        # control
+        ticks = self._ticks
+        self._ticks = ticks + 1
+        if not self.armed:
+            self.motors = _MOTORS_OFF
+            return _MOTORS_OFF
+        if self._thr_low:  # armed at throttle <= mincheck: idle, loops reset (airmode off)
+            if not self._loops_clean:
+                self._reset_loops()
+            self.motors = self._motors_idle
+            return self._motors_idle
+        if ticks % self._angle_every == 0:
+            sq = self._sp_q
+            if angle:
+                est = self.estimator
+                al = self.angle_loop
+                self._rate_sp = (al.roll.update(sq[0], est.roll), al.pitch.update(sq[1], est.pitch),
+                                 sq[4])  # fmt: skip
+                self._angle_clean = False
+            else:
+                if not self._angle_clean:
+                    self.angle_loop.reset()
+                    self._angle_clean = True
+                self._rate_sp = (sq[2], sq[3], sq[4])
+        self._loops_clean = False
+        roll_update, pitch_update, yaw_update = self._rate_updates
+        p_sp, q_sp, r_sp = self._rate_sp
+        span = self._span_q
+        # fixed.div(Δ, span) written out (span > 0: the quotient truncates toward zero by
+        # the numerator's sign), saturated to int32 as div does
+        x = roll_update(p_sp, p) << 16
+        dr = x // span if x >= 0 else -(-x // span)
+        x = pitch_update(q_sp, q) << 16
+        dp = x // span if x >= 0 else -(-x // span)
+        x = yaw_update(r_sp, r) << 16
+        dy = x // span if x >= 0 else -(-x // span)
+        if not (_I32_MIN <= dr <= _I32_MAX and _I32_MIN <= dp <= _I32_MAX
+                and _I32_MIN <= dy <= _I32_MAX):  # fmt: skip
+            dr, dp, dy = fx.sat(dr), fx.sat(dp), fx.sat(dy)
+        m1, m2, m3, m4 = mix(self._t_q, dr, dp, dy)
+        # the mix over [idle, 1]: idle + fixed.mul(span, m), which cannot saturate (m and
+        # span are within [0, 1])
+        idle = self._idle_q
+        m = self.motors = (
+            (idle + ((span * m1 + 32768) >> 16)) * _F,
+            (idle + ((span * m2 + 32768) >> 16)) * _F,
+            (idle + ((span * m3 + 32768) >> 16)) * _F,
+            (idle + ((span * m4 + 32768) >> 16)) * _F,
+        )
         return m
 
     # -- serial --------------------------------------------------------------------------
 
-    def _receive(self) -> None:
-        data = self.uart.read(4096)
-        if not data:
-            return
+    def _receive(self, data: bytes) -> None:
         room = self.config.rx_buffer - self._queued_bytes - self.parser.pending
         if len(data) > room:
             self.rx_overruns += len(data) - max(room, 0)
@@ -580,9 +860,11 @@ class VirtualF411:
             if not data:
                 return
         now = self._now_us
+        size = self._frame_size
         for frame in self.parser.feed(data):
-            self._queue.append((frame, now))
-            self._queued_bytes += len(frame.raw)
+            n = size(frame)
+            self._queue.append((frame, now, n))
+            self._queued_bytes += n
         if len(self._queue) > self.max_queue_depth:
             self.max_queue_depth = len(self._queue)
 
@@ -590,8 +872,8 @@ class VirtualF411:
         """One run of TASK_SERIAL: at most one MSP frame handled."""
         if not self._queue:
             return
-        frame, arrived = self._queue.popleft()
-        self._queued_bytes -= len(frame.raw)
+        frame, arrived, size = self._queue.popleft()
+        self._queued_bytes -= size
         self.commands_processed += 1
         self.last_command_delay_us = now_us - arrived
         if frame.direction != msp.DIR_REQUEST:
@@ -602,8 +884,128 @@ class VirtualF411:
         if payload is None:
             self.errors_sent += 1
             self.uart.write(encode_error(frame.cmd, frame.version, **opts))
-        else:
+        elif payload:
             self.uart.write(encode_response(frame.cmd, payload, frame.version, **opts))
+        else:  # an ack (MSP_SET_RAW_RC 50 times a second): the same bytes every time
+            key = (frame.cmd, frame.version, frame.flag, frame.v2_in_v1)
+            ack = self._acks.get(key)
+            if ack is None:
+                ack = self._acks[key] = encode_response(frame.cmd, b"", frame.version, **opts)
+            self.uart.write(ack)
+
+    # -- MAVLink (F411Config.protocol "mavlink") -------------------------------------------
+
+    def _mavlink_task(self) -> None:
+        """One serial task run: every complete MAVLink frame waiting is handled (a MAVLink
+        FC parses what its UART holds; nothing is answered)."""
+        now_us = self._now_us
+        queue = self._queue
+        while queue:
+            msg, arrived, size = queue.popleft()
+            self._queued_bytes -= size
+            self.commands_processed += 1
+            self.last_command_delay_us = now_us - arrived
+            name = msg.get_type()
+            if name == "RC_CHANNELS_OVERRIDE":
+                self._rc_override(msg)
+            elif name == "HEARTBEAT":
+                self.gcs_heartbeats += 1
+            else:
+                self.mav_ignored += 1
+
+    def _rc_override(self, msg: Any) -> None:
+        """RC_CHANNELS_OVERRIDE as the receiver: accepted from the GCS system only (ArduPilot's
+        SYSID_MYGCS rule) and addressed to this FC; "ignore" keeps a channel's last value,
+        "release" hands it back to a radio this FC does not have (no value)."""
+        cfg = self.config
+        gcs = cfg.mav_gcs_system_id
+        if (
+            (gcs is not None and msg.get_srcSystem() != gcs)
+            or msg.target_system not in (0, cfg.mav_system_id)
+            or msg.target_component not in (0, cfg.mav_component_id)
+        ):
+            self.overrides_refused += 1
+            return
+        raw = self._raw
+        channels = [
+            raw[i] if v is RcOverride.IGNORE else 0 if v is RcOverride.RELEASE else v
+            for i, v in enumerate(rc_override_channels(msg))
+        ]
+        self._rc_frame(channels)
+
+    def _mav_streams(self, now_us: int) -> None:
+        """The streams due at this tick, each once (a late tick does not send a burst)."""
+        out = []
+        for stream in self._streams:
+            if now_us >= stream[0]:
+                while now_us >= stream[0]:
+                    stream[0] += stream[1]
+                out.append(self.mav.encode(stream[2]()))
+        self._next_stream_us = min(stream[0] for stream in self._streams)
+        self.uart.write(b"".join(out))
+
+    def _mav_heartbeat(self) -> Any:
+        """HEARTBEAT: a generic autopilot on a quadrotor; base_mode armed, stabilised (ANGLE),
+        manual input; system_status STANDBY, ACTIVE armed, CRITICAL in a stage-2 failsafe."""
+        base = mavlink2.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if self.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        if self._angle_mode:
+            base |= mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self._failsafe_active:
+            state = mavlink2.MAV_STATE_CRITICAL
+        else:
+            state = mavlink2.MAV_STATE_ACTIVE if self.armed else mavlink2.MAV_STATE_STANDBY
+        return mav_heartbeat(
+            type=mavlink2.MAV_TYPE_QUADROTOR,
+            autopilot=mavlink2.MAV_AUTOPILOT_GENERIC,
+            base_mode=base,
+            system_status=state,
+        )
+
+    def _gyro_frd(self) -> tuple[float, float, float]:
+        """The chip's latest rates in FRD, rad/s."""
+        g, k = self.imu.gyro, _DEG / Mpu6000.GYRO_LSB_PER_DPS
+        return g[0] * k, -g[1] * k, -g[2] * k
+
+    def _mav_attitude(self) -> Any:
+        """ATTITUDE: the estimate (rad, FRD/ZYX; yaw from the gyro, 0 at boot) and the body
+        rates (rad/s)."""
+        e = self.estimator
+        p, q, r = self._gyro_frd()
+        return mav_attitude(self._boot_ms(), e.roll * _F, e.pitch * _F, e.yaw * _F, p, q, r)
+
+    def _mav_scaled_imu(self) -> Any:
+        """SCALED_IMU: the specific force in FRD in mG (level: zacc −1000, as ArduPilot sends
+        it) and the rates in mrad/s, int16; no magnetometer, no temperature."""
+        a = self.imu.acc
+        k = 1000 / Mpu6000.ACC_LSB_PER_G
+        p, q, r = self._gyro_frd()
+        return mav_scaled_imu(
+            self._boot_ms(),
+            xacc=_int16(a[0] * k),
+            yacc=_int16(-a[1] * k),
+            zacc=_int16(-a[2] * k),
+            xgyro=_int16(p * 1000),
+            ygyro=_int16(q * 1000),
+            zgyro=_int16(r * 1000),
+        )
+
+    def _mav_sys_status(self) -> Any:
+        """SYS_STATUS: gyro and accelerometer present, enabled, healthy; the battery the
+        runner passes to ``step`` (mV, cA; the remaining charge is not estimated)."""
+        volts, amps, _ = self._battery
+        sensors = mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+        return mav_sys_status(
+            onboard_control_sensors_present=sensors,
+            onboard_control_sensors_enabled=sensors,
+            onboard_control_sensors_health=sensors,
+            voltage_battery=_clamp_round(float(volts) * 1000, 0, 0xFFFE),
+            current_battery=_clamp_round(float(amps) * 100, -1, 0x7FFF),
+        )
+
+    def _boot_ms(self) -> int:
+        return (self.uptime_us // 1000) & 0xFFFFFFFF
 
     # -- the MSP commands (each returns the reply payload, None for an error reply) ---------
 
@@ -765,7 +1167,7 @@ class VirtualF411:
         return out
 
     def _rc_frame(self, channels: Sequence[int]) -> None:
-        """MSP_SET_RAW_RC processed (rxMspFrameReceive; channels not sent are zero)."""
+        """An RC frame processed (rxMspFrameReceive; channels not sent are zero)."""
         cfg = self.config
         lo, hi = cfg.rx_min_us, cfg.rx_max_us
         n = len(channels)
@@ -780,85 +1182,95 @@ class VirtualF411:
         self.rc_frames += 1
         self.last_rc_us = self._now_us
         self._rc_new = True
+        self._rc_dirty = True
 
-    def _update_rx(self, now: int) -> None:
-        """rx.c and failsafe.c's link bookkeeping."""
-        cfg = self.config
-        if self._rc_new:  # failsafeOnValidDataReceived
-            self._rc_new = False
-            self._valid_rx_at = now
-            if self._rx_failed_at is None:
-                self._rx_failed_at = now
-                self._flags |= ARMING_DISABLED_RX_FAILSAFE
-            if now - self._rx_failed_at > cfg.failsafe_recovery_delay_s * 1e6:
-                self._link_up = True
-                self._flags &= ~ARMING_DISABLED_RX_FAILSAFE
-        elif not self.rx_signal:  # failsafeOnValidDataFailed
+    def _valid_rx_data(self, now: int) -> None:
+        """failsafeOnValidDataReceived."""
+        self._rc_new = False
+        self._valid_rx_at = now
+        if self._rx_failed_at is None:
+            self._rx_failed_at = now
+            self._flags |= ARMING_DISABLED_RX_FAILSAFE
+        if now - self._rx_failed_at > self._recovery_us:
+            self._link_up = True
+            self._flags &= ~ARMING_DISABLED_RX_FAILSAFE
+
+    def _rx_failing(self, now: int) -> bool:
+        """No new frame and the last one old (or none): failsafeOnValidDataFailed and
+        failsafeCheckDataFailurePeriod. Returns rxIsReceivingSignal."""
+        valid_at = self._valid_rx_at
+        since = now - (self._boot_us if valid_at is None else valid_at)
+        rx_signal = valid_at is not None and since <= self._rx_loss_us
+        if not rx_signal:
             self._flags |= ARMING_DISABLED_RX_FAILSAFE
             self._rx_failed_at = now
-        last = self._valid_rx_at if self._valid_rx_at is not None else self._boot_us
-        if now - last > cfg.failsafe_delay_s * 1e6:  # failsafeCheckDataFailurePeriod
+        if since > self._fs_delay_us:
             self._link_up = False
             self._flags |= ARMING_DISABLED_RX_FAILSAFE
+        return rx_signal
 
-    def _compose_rc(self) -> None:
-        """This tick's rcData: the last valid frame, with stage 1 or stage 2 applied."""
+    def _compose_rc(self, kind: int) -> None:
+        """rcData from the last valid frame with stage 1 (``_RC_STAGE1``: sticks centred) or
+        stage 2 (``_RC_LANDING``: sticks centred, the failsafe throttle) applied, and what
+        depends on it alone: the boxes' states, the stick setpoints, the collective."""
         cfg = self.config
         rc = self._internal(self._raw)
-        if self._phase == LANDING:
+        if kind == _RC_LANDING:
             rc[ROLL] = rc[PITCH] = rc[YAW] = PWM_RANGE_MIDDLE
             rc[THROTTLE] = cfg.failsafe_throttle_us
-        elif self._valid_rx_at is not None and not self.rx_signal:  # stage 1
+        elif kind == _RC_STAGE1:
             rc[ROLL] = rc[PITCH] = rc[YAW] = PWM_RANGE_MIDDLE
         self._rc_data = rc
+        self._rc_kind = kind
+        self._rc_dirty = False
+        self._arm_box = _box_active(self._arm_ranges, rc)
+        self._angle_box = _box_active(self._angle_ranges, rc)
+        d_roll, d_pitch, d_yaw = _stick(rc[ROLL]), _stick(rc[PITCH]), _stick(rc[YAW])
+        yaw_rate = d_yaw * self._yaw_rate_max
+        # (roll, pitch) in angle mode (angles) and in acro (rates), the yaw rate
+        angle, acro = self._angle_limit, self._acro_rate_max
+        sticks = (d_roll * angle, -d_pitch * angle, d_roll * acro, -d_pitch * acro, yaw_rate)
+        self._sticks = sticks
+        self._sp_q = tuple(_floor(v * _Q + 0.5) for v in sticks)
+        thr_us = rc[THROTTLE]
+        self._thr_low = thr_us <= cfg.mincheck_us
+        t = (thr_us - cfg.mincheck_us) / (PWM_RANGE_MAX - cfg.mincheck_us)
+        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+        self._t_q = fx.from_float(t)
+        self._collective = cfg.motor_idle + (1 - cfg.motor_idle) * t
 
     @property
     def rx_signal(self) -> bool:
         """A valid RC frame was processed within ``rx_loss_ms`` (rxIsReceivingSignal)."""
         v = self._valid_rx_at
-        return v is not None and self._now_us - v <= self.config.rx_loss_ms * 1000
-
-    def _box_active(self, ranges: list[tuple[int, int, int, int]]) -> bool:
-        for _, aux, start, end in ranges:
-            value = self._rc_data[NON_AUX_CHANNEL_COUNT + aux]
-            value = min(max(value, msp.CHANNEL_RANGE_MIN), msp.CHANNEL_RANGE_MAX - 1)
-            if start <= value < end:
-                return True
-        return False
-
-    def _throttle_low(self) -> bool:
-        return self._rc_data[THROTTLE] <= self.config.mincheck_us
+        return v is not None and self._now_us - v <= self._rx_loss_us
 
     # -- failsafe --------------------------------------------------------------------------
 
-    def _update_failsafe(self, now: int) -> None:
-        """failsafeUpdateState with failsafe_procedure AUTO-LAND."""
-        cfg = self.config
-        recovery_us = cfg.failsafe_recovery_delay_s * 1e6
-        phase = self._phase
-        if phase == IDLE:
-            if not self.armed:
-                self._throttle_low_until_us = 0
-                return
-            if not self._throttle_low():
-                self._throttle_low_until_us = now + cfg.failsafe_throttle_low_delay_s * 1e6
-            if self._link_up:
-                return
-            self._failsafe_active = True
-            self._failsafe_mode = True
-            if now > self._throttle_low_until_us:  # JustDisarm
-                self._landed(now)
-                return
-            self._phase = LANDING
-            self._landing_deadline_us = now + cfg.failsafe_off_delay_s * 1e6
+    def _failsafe_begins(self, now: int) -> None:
+        """failsafeUpdateState, IDLE, armed, the link down: stage 2 (or JustDisarm)."""
+        self._failsafe_active = True
+        self._failsafe_mode = True
+        if now > self._throttle_low_until_us:  # JustDisarm
+            self._landed(now)
             return
-        if phase == LANDING:
+        self._phase = LANDING
+        self._landing_deadline_us = now + self.config.failsafe_off_delay_s * 1e6
+
+    def _update_failsafe(self, now: int) -> None:
+        """failsafeUpdateState (AUTO-LAND) in the LANDING and RX_LOSS_MONITORING phases (the
+        IDLE phase is inline in :meth:`step`)."""
+        if self._phase == LANDING:
             if self._link_up:
                 self._recovered(now)
                 return
             acc = self.imu.acc
             jolt = math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2) / Mpu6000.ACC_LSB_PER_G
-            if now > self._landing_deadline_us or jolt >= cfg.landing_jolt_g or not self.armed:
+            if (
+                now > self._landing_deadline_us
+                or jolt >= self.config.landing_jolt_g
+                or not self.armed
+            ):
                 self._landed(now)
             return
         # RX_LOSS_MONITORING
@@ -866,16 +1278,16 @@ class VirtualF411:
             if now > self._receiving_period_us:
                 self._recovered(now)
         else:
-            self._receiving_period_us = now + recovery_us
+            self._receiving_period_us = now + self._recovery_us
 
     def _landed(self, now: int) -> None:
         self._disarm()
         self._flags |= ARMING_DISABLED_FAILSAFE
-        self._receiving_period_us = now + self.config.failsafe_recovery_delay_s * 1e6
+        self._receiving_period_us = now + self._recovery_us
         self._phase = RX_LOSS_MONITORING
 
     def _recovered(self, now: int) -> None:
-        self._throttle_low_until_us = now + self.config.failsafe_throttle_low_delay_s * 1e6
+        self._throttle_low_until_us = now + self._throttle_low_delay_us
         self._phase = IDLE
         self._failsafe_active = False
         self._failsafe_mode = False
@@ -883,136 +1295,45 @@ class VirtualF411:
 
     # -- arming ----------------------------------------------------------------------------
 
-    def _update_arming(self, now: int) -> None:
-        cfg = self.config
-        arm_box = self._box_active(self._arm_ranges)
-        if self.armed:
-            if not arm_box and self.rx_signal and not self._failsafe_active:
-                self._disarm()
+    def _update_arming(self, now: int, have_rx: bool) -> None:
+        """updateArmingStatus while disarmed; arms when the ARM box is on and nothing blocks."""
+        arm_box = self._arm_box
+        flags = self._flags
+        if now - self._boot_us >= self._boot_grace_us:
+            flags &= ~ARMING_DISABLED_BOOT_GRACE_TIME
+        if have_rx and not self._had_rx and arm_box:
+            flags |= ARMING_DISABLED_NOT_DISARMED
+        elif have_rx and not arm_box:
+            flags &= ~ARMING_DISABLED_NOT_DISARMED
+        self._had_rx = have_rx
+        if self._thr_low:
+            flags &= ~ARMING_DISABLED_THROTTLE
         else:
-            flags = self._flags
-            if now - self._boot_us >= cfg.boot_grace_s * 1e6:
-                flags &= ~ARMING_DISABLED_BOOT_GRACE_TIME
-            have_rx = self.rx_signal
-            if have_rx and not self._had_rx and arm_box:
-                flags |= ARMING_DISABLED_NOT_DISARMED
-            elif have_rx and not arm_box:
-                flags &= ~ARMING_DISABLED_NOT_DISARMED
-            self._had_rx = have_rx
-            if self._throttle_low():
-                flags &= ~ARMING_DISABLED_THROTTLE
-            else:
-                flags |= ARMING_DISABLED_THROTTLE
-            _, cr, _, cp = self.estimator.tilt  # (sin φ, cos φ, sin θ, cos θ)
-            if cr * cp * (_F * _F) < self._cos_small:
-                flags |= ARMING_DISABLED_ANGLE
-            else:
-                flags &= ~ARMING_DISABLED_ANGLE
-            arm_switch = self.variant.arm_switch_bit
-            if flags and arm_box:
-                flags |= arm_switch
-            elif not arm_box:
-                flags &= ~arm_switch
-            self._flags = flags
-            if arm_box and not flags:
-                self.armed = True
-                self._reset_loops()
-        self._angle_mode = self._box_active(self._angle_ranges) or self._failsafe_active
+            flags |= ARMING_DISABLED_THROTTLE
+        _, cr, _, cp = self.estimator.tilt  # (sin φ, cos φ, sin θ, cos θ)
+        if cr * cp * (_F * _F) < self._cos_small:
+            flags |= ARMING_DISABLED_ANGLE
+        else:
+            flags &= ~ARMING_DISABLED_ANGLE
+        arm_switch = self.variant.arm_switch_bit
+        if flags and arm_box:
+            flags |= arm_switch
+        elif not arm_box:
+            flags &= ~arm_switch
+        self._flags = flags
+        if arm_box and not flags:
+            self.armed = True
+            self._reset_loops()
 
     def _disarm(self) -> None:
         self.armed = False
         self._reset_loops()
 
-    # -- estimation and control ------------------------------------------------------------
-
-    def _estimate(self) -> None:
-        g, a = self.imu.gyro, self.imu.acc
-        # FLU chip axes to FRD, Q16
-        gq = (math.floor(g[0] * _GYRO_Q16 + 0.5), math.floor(-g[1] * _GYRO_Q16 + 0.5),
-              math.floor(-g[2] * _GYRO_Q16 + 0.5))  # fmt: skip
-        self._gyro_q = gq
-        gs, acs = self._gyro_sum, self._acc_sum
-        gs[0] += gq[0]
-        gs[1] += gq[1]
-        gs[2] += gq[2]
-        acs[0] += a[0]
-        acs[1] += -a[1]
-        acs[2] += -a[2]
-        self._n_sum += 1
-        if self._n_sum < self.config.angle_every:
-            return
-        n = self._n_sum
-        k = _ACC_Q16 / n
-        self.estimator.update(
-            round(gs[0] / n), round(gs[1] / n), round(gs[2] / n),
-            math.floor(acs[0] * k + 0.5), math.floor(acs[1] * k + 0.5),
-            math.floor(acs[2] * k + 0.5),
-        )  # fmt: skip
-        self._gyro_sum = [0, 0, 0]
-        self._acc_sum = [0, 0, 0]
-        self._n_sum = 0
-
     def _reset_loops(self) -> None:
         self.angle_loop.reset()
         self.rate_loop.reset()
         self._rate_sp = (0, 0, 0)
-
-    def _stick(self, internal: int) -> float:
-        d = (self._rc_data[internal] - PWM_RANGE_MIDDLE) / 500.0
-        return -1.0 if d < -1.0 else 1.0 if d > 1.0 else d
-
-    def _control(self) -> tuple[float, float, float, float]:
-        cfg = self.config
-        angle = self._angle_mode
-        d_roll, d_pitch, d_yaw = self._stick(ROLL), self._stick(PITCH), self._stick(YAW)
-        yaw_rate = d_yaw * self._yaw_rate_max
-        if angle:
-            roll_sp, pitch_sp = d_roll * self._angle_limit, -d_pitch * self._angle_limit
-        else:
-            roll_sp, pitch_sp = d_roll * self._acro_rate_max, -d_pitch * self._acro_rate_max
-        thr_us = self._rc_data[THROTTLE]
-        t = (thr_us - cfg.mincheck_us) / (PWM_RANGE_MAX - cfg.mincheck_us)
-        t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
-        if not self.armed:
-            self._setpoint = StickSetpoint(angle, roll_sp, pitch_sp, yaw_rate, 0.0)
-            self._motors_q = (0, 0, 0, 0)
-            self.motors = (0.0, 0.0, 0.0, 0.0)
-            return self.motors
-        idle, span = self._idle_q, self._span_q
-        self._setpoint = StickSetpoint(
-            angle, roll_sp, pitch_sp, yaw_rate, cfg.motor_idle + (1 - cfg.motor_idle) * t
-        )
-        if thr_us <= cfg.mincheck_us:
-            self._reset_loops()
-            self._motors_q = (idle, idle, idle, idle)
-            m = idle * _F
-            self.motors = (m, m, m, m)
-            return self.motors
-        if self._ticks % cfg.angle_every == 0:
-            r_sp = math.floor(yaw_rate * _Q + 0.5)
-            if angle:
-                est = self.estimator
-                al = self.angle_loop
-                self._rate_sp = (
-                    al.roll.update(math.floor(roll_sp * _Q + 0.5), est.roll),
-                    al.pitch.update(math.floor(pitch_sp * _Q + 0.5), est.pitch),
-                    r_sp,
-                )
-            else:
-                self.angle_loop.reset()
-                self._rate_sp = (
-                    math.floor(roll_sp * _Q + 0.5),
-                    math.floor(pitch_sp * _Q + 0.5),
-                    r_sp,
-                )
-        p, q, r = self._gyro_q
-        dr, dp, dy = self.rate_loop.update(*self._rate_sp, p, q, r)
-        # mix over [idle, 1]: the differential in PWM units, scaled into the mixer's range
-        mixed = mix(fx.from_float(t), fx.div(dr, span), fx.div(dp, span), fx.div(dy, span))
-        mq = tuple(idle + fx.mul(span, v) for v in mixed)
-        self._motors_q = mq
-        self.motors = (mq[0] * _F, mq[1] * _F, mq[2] * _F, mq[3] * _F)
-        return self.motors
+        self._angle_clean = self._loops_clean = True
 
     # -- read-outs ---------------------------------------------------------------------------
 
@@ -1086,7 +1407,17 @@ class VirtualF411:
     @property
     def setpoint(self) -> StickSetpoint:
         """What the sticks asked for at the last tick."""
-        return self._setpoint
+        if self._boot_us is None:
+            return StickSetpoint(False, 0.0, 0.0, 0.0, 0.0)
+        angle = self._angle_mode
+        r_angle, p_angle, r_acro, p_acro, yaw_rate = self._sticks
+        return StickSetpoint(
+            angle,
+            r_angle if angle else r_acro,
+            p_angle if angle else p_acro,
+            yaw_rate,
+            self._collective if self.armed else 0.0,
+        )
 
     @property
     def motor_values(self) -> list[int]:
@@ -1114,7 +1445,7 @@ class VirtualF411:
 
     def counters(self) -> dict[str, Any]:
         """The serial and receiver counters in one dict (for logs and metrics)."""
-        return {
+        out = {
             "commands_processed": self.commands_processed,
             "errors_sent": self.errors_sent,
             "queue_depth": self.queue_depth,
@@ -1125,3 +1456,8 @@ class VirtualF411:
             "last_rc_us": self.last_rc_us,
             "last_command_delay_us": self.last_command_delay_us,
         }
+        if self.mav is not None:
+            out["overrides_refused"] = self.overrides_refused
+            out["gcs_heartbeats"] = self.gcs_heartbeats
+            out["mav_ignored"] = self.mav_ignored
+        return out

@@ -68,6 +68,7 @@ __all__ = [
     "MemoryLink",
     "PtyLink",
     "SerialLink",
+    "TcpServerLink",
     "UdpLink",
     "describe_spec",
     "link_budget",
@@ -94,10 +95,12 @@ Link specs (where a UART goes):
   udp://HOST:PORT[?local=LPORT]  each write a datagram to HOST:PORT; reads what arrives at
                                  local port LPORT (default: a free one)
   udp-listen://HOST:PORT         bind HOST:PORT, reply to whoever sent last
+  tcp-listen://HOST:PORT         a TCP server on HOST:PORT (0: a free port) holding one client
+                                 at a time, for pyserial's socket://HOST:PORT
   mem                            an in-memory line inside the simulation, timed at the baud rate
 """
 
-LinkKind = Literal["serial", "pty", "udp", "udp-listen", "mem"]
+LinkKind = Literal["serial", "pty", "udp", "udp-listen", "tcp-listen", "mem"]
 _ROLES = ("host", "device")
 _HOST_LABEL = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?")
 _NEEDS_HOST_PORT = ("socket", "rfc2217")
@@ -166,6 +169,9 @@ def parse_spec(spec: str) -> LinkSpec:
     scheme = scheme.lower()
     if scheme in ("udp", "udp-listen"):
         return _parse_udp(spec, scheme, rest)
+    if scheme == "tcp-listen":
+        host, port = _split_host_port(rest, spec, port_min=0)
+        return LinkSpec(spec, "tcp-listen", host=host, port=port)
     if not _pyserial_knows(scheme):
         raise LinkSpecError(
             f"unknown link scheme {scheme!r} in {spec!r}; accepted forms:\n{SPEC_HELP}"
@@ -191,6 +197,8 @@ def describe_spec(spec: str) -> str:
     if p.kind == "udp-listen":
         where = _netloc(p.host or "", p.port) if p.port else f"a free port on {p.host}"
         return f"UDP bound to {where}, replying to whoever sent last"
+    if p.kind == "tcp-listen":
+        return f"a TCP server on {_netloc(p.host or '', p.port or 0)} for one client"
     if p.target and "://" in p.target:
         return f"pyserial URL {p.target}"
     return f"serial device {p.target}"
@@ -783,6 +791,108 @@ class UdpLink(_OsLink):
         return []
 
 
+class TcpServerLink(_StreamLink):
+    """A TCP server that is one end of a line, as Betaflight SITL's UART ports are: it holds
+    one client at a time (a second connection is accepted and closed at once); the client
+    reaches it with pyserial's ``socket://HOST:PORT``. Without a client, reads return
+    nothing and writes are dropped (counted); a client that goes away makes room for the
+    next. ``port`` 0 takes a free port (``.port`` tells which)."""
+
+    def __init__(self, host: str, port: int, *, baud: int = DEFAULT_BAUD,
+                 tx_buffer: int = TX_BUFFER) -> None:  # fmt: skip
+        _check_baud(baud)
+        family, address = _resolve(host, port, f"tcp-listen://{_netloc(host, port)}")
+        self._closed = True
+        try:
+            server = socket.socket(family, socket.SOCK_STREAM)
+            server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            server.bind(address)
+            server.listen(1)
+            server.setblocking(False)
+        except OSError as exc:
+            raise LinkError(f"cannot listen on tcp-listen://{_netloc(host, port)}: {exc}") from exc
+        self.host = host
+        self.port = server.getsockname()[1]
+        super().__init__(f"tcp-listen://{_netloc(host, self.port)}", tx_buffer)
+        self._server = server
+        self._client: socket.socket | None = None
+        self._baud = baud
+        self.clients = 0  # connections served so far
+
+    @property
+    def connected(self) -> bool:
+        self._accept()
+        return self._client is not None
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self._server.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if self._client is None:
+                conn.setblocking(False)
+                self._client = conn
+                self.clients += 1
+            else:
+                conn.close()
+
+    def _drop_client(self) -> None:
+        if self._client is not None:
+            with contextlib.suppress(OSError):
+                self._client.close()
+            self._client = None
+            self._pending.clear()
+
+    def read(self, max_bytes: int = 4096) -> bytes:
+        self._check_open()
+        _check_max_bytes(max_bytes)
+        self._accept()
+        if self._client is None:
+            return b""
+        self.pump()
+        try:
+            data = self._client.recv(max_bytes)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            self._drop_client()
+            return b""
+        if not data:  # the client went away
+            self._drop_client()
+        return data
+
+    def _send_some(self, data: bytes | bytearray) -> int:
+        self._accept()
+        if self._client is None:
+            self.dropped += len(data)
+            return len(data)
+        try:
+            return self._client.send(data)
+        except (BlockingIOError, InterruptedError):
+            return 0
+        except OSError:
+            self._drop_client()
+            return len(data)
+
+    @property
+    def baudrate(self) -> int:
+        return self._baud
+
+    def set_baudrate(self, baud: int) -> None:
+        _check_baud(baud)
+        self._baud = baud
+
+    def _release(self) -> None:
+        self._drop_client()
+        self._server.close()
+
+    def _details(self) -> list[str]:
+        return [*super()._details(), "client connected" if self._client else "no client"]
+
+
 def _netloc(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
@@ -895,6 +1005,9 @@ def open_link(
         return host if role == "host" else device
     if parsed.kind == "pty":
         return PtyLink(baud)
+    if parsed.kind == "tcp-listen":
+        assert parsed.host is not None and parsed.port is not None
+        return TcpServerLink(parsed.host, parsed.port, baud=baud)
     if parsed.kind in ("udp", "udp-listen"):
         assert parsed.host is not None and parsed.port is not None
         return UdpLink(

@@ -629,8 +629,106 @@ def test_config_errors_name_the_value():
         ({"rcmap": (0, 1, 2, 3, 4, 5, 6, 6)}, "rcmap"),
         ({"mode_ranges": ((0, 0, 1700, 1710),)}, "mode_ranges"),
         ({"boxes": (1, 2)}, "boxes"),
+        ({"protocol": "crsf"}, "protocol"),
+        ({"mav_system_id": 0}, "mav_system_id"),
+        ({"mav_gcs_system_id": 256}, "mav_gcs_system_id"),
+        ({"mav_imu_hz": 0.0}, "mav_imu_hz"),
     ):
         with pytest.raises(ValueError, match=word):
             F411Config(**bad)
     with pytest.raises(ValueError, match="tick_us"):
         VirtualF411(ChunkUart([]), tick_us=0)
+
+
+# -- the per-tick path: unchanged outputs ---------------------------------------------------
+
+# blake2b-128 of every tick's PWM and every byte the FC sent in the flight of
+# test_a_20_s_closed_loop_flight_is_bit_identical, recorded with the straightforward
+# (pre-optimisation) implementation of VirtualF411.step. The plant, firmware_ref's PIDs,
+# estimator and mixer, and protocol.msp feed into it too: when one of them changes on
+# purpose, check the flight still passes the other tests here, then record the new value.
+CLOSED_LOOP_DIGEST = "780d23dd67deff28dc8a092cd993a097"
+
+
+def closed_loop_digest():
+    """A 20 s flight of the plant through the FC, in angle mode and acro, with MSP polls, an
+    RC drop into stage 1 and back, a landing and a disarm; returns (digest, bench, the
+    (armed, stage, angle mode) states seen)."""
+    import hashlib
+
+    plant = Plant(PlantParams())
+    b = Bench(plant=plant, boot_grace_s=0.5, seed=3)
+    h = hashlib.blake2b(digest_size=16)
+    pack = struct.Struct("<4d").pack
+    polls = (msp.MSP_ATTITUDE, msp.MSP_RAW_IMU, msp.MSP_STATUS, msp.MSP_ANALOG, msp.MSP_MOTOR,
+             msp.MSP_RC)  # fmt: skip
+    script = {
+        0.0: dict(),
+        0.7: dict(arm=True),
+        0.8: dict(arm=True, throttle=1330),
+        3.0: dict(arm=True, throttle=1300, roll=1600),
+        5.0: dict(arm=True, throttle=1300, pitch=1400, yaw=1560),
+        7.0: dict(arm=True, throttle=1295),
+        9.0: None,  # RC lost for 0.6 s: stage 1, then back
+        9.6: dict(arm=True, throttle=1295),
+        11.0: dict(arm=True, throttle=1295, roll=1530, angle=False),  # acro, briefly
+        11.3: dict(arm=True, throttle=1295),
+        13.0: dict(arm=True, throttle=1200),  # down to the ground
+        18.0: dict(arm=True, throttle=1000),
+        19.0: dict(),  # disarmed
+    }
+    b.battery = (7.8, 2.5, 10.0)
+    states = set()
+    for k in range(20_000):
+        t = k / 1000
+        if t in script:
+            sticks = script[t]
+            if sticks is None:
+                b.rc = None
+            else:
+                b.set_rc(**sticks)
+        if k % 33 == 0:
+            b.send(encode_request(polls[k // 33 % len(polls)]))
+        seen = len(b.replies)
+        b.tick()
+        h.update(pack(*b.pwm))
+        for _, frame in b.replies[seen:]:
+            h.update(frame.raw)
+        states.add((b.fc.armed, b.fc.stage, b.fc.angle_mode))
+    return h.hexdigest(), b, states
+
+
+def test_imu_noise_is_the_gaussian_stream_of_the_seed_across_blocks():
+    """The MPU6000 draws its noise a block at a time; the readings are those of drawing
+    GaussianStream(seed).three() for the gyro, then for the accelerometer, every sample
+    (σ = amplitude/2 of table 4.1; 10922 samples use up one block of 2^16 draws)."""
+    from sim_bridge.flight_controller import Mpu6000
+    from sim_bridge.sensing import GaussianStream, NoisySensors
+
+    scale = 400.0  # noise far above one LSB, so the quantised readings show every draw
+    imu = Mpu6000(seed=11, noise_scale=scale)
+    stream = GaussianStream(11)
+    sg = 0.5 * scale * NoisySensors.GYRO_AMPLITUDE
+    sa = 0.5 * scale * NoisySensors.ACC_AMPLITUDE
+    k_gyro, k_acc = 16.4 * 180 / math.pi, 2048 / 9.80665
+    rates, force = (0.2, -0.1, 0.05), (0.5, -0.25, -G)
+    mismatches = 0
+    for _ in range(11_000):
+        imu.sample(rates, force)  # constant truth: the delay lines do not matter
+        n = stream.three()
+        gyro = [math.floor(s * (v + sg * e) * k_gyro + 0.5)
+                for s, v, e in zip((1, -1, -1), rates, n, strict=True)]  # fmt: skip
+        n = stream.three()
+        acc = [math.floor(s * (v + sa * e) * k_acc + 0.5)
+               for s, v, e in zip((1, -1, -1), force, n, strict=True)]  # fmt: skip
+        mismatches += imu.gyro != tuple(gyro) or imu.acc != tuple(acc)
+    assert mismatches == 0
+
+
+def test_a_20_s_closed_loop_flight_is_bit_identical():
+    digest, b, states = closed_loop_digest()
+    # the flight did what the script says (so the digest covers those paths)
+    assert {(True, 0, True), (True, 1, True), (True, 0, False), (False, 0, True)} <= states
+    assert b.fc.rc_frames > 900 and b.fc.commands_processed > 1500 and not b.fc.armed
+    assert b.fc.failsafe_phase == "IDLE" and b.fc.errors_sent == 0
+    assert digest == CLOSED_LOOP_DIGEST

@@ -522,3 +522,39 @@ def test_an_unclosed_link_warns_and_frees_its_descriptors() -> None:
         gc.collect()
     with pytest.raises(OSError):
         os.fstat(fd)
+
+
+def test_tcp_listen_serves_one_pyserial_client_at_a_time():
+    server = open_link("tcp-listen://127.0.0.1:0")
+    try:
+        assert server.read() == b"" and not server.connected
+        server.write(b"lost")  # no client yet: dropped and counted
+        assert server.dropped == 4
+        url = f"socket://127.0.0.1:{server.port}"
+        client = serial.serial_for_url(url, timeout=0.5)
+        try:
+            deadline = time.monotonic() + 2
+            while not server.connected and time.monotonic() < deadline:
+                time.sleep(0.01)
+            second = socket.create_connection(("127.0.0.1", server.port), timeout=2)
+            time.sleep(0.05)
+            assert server.connected  # the server's poll accepts the second and closes it
+            assert second.recv(10) == b""  # closed at once
+            second.close()
+            client.write(b"ping")
+            got = b""
+            while len(got) < 4 and time.monotonic() < deadline:
+                got += server.read()
+            assert got == b"ping"
+            server.write(b"pong")
+            assert client.read(4) == b"pong"
+        finally:
+            client.close()
+        deadline = time.monotonic() + 2
+        while server.read() == b"" and server.connected and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not server.connected and server.clients == 1  # room for the next client
+    finally:
+        server.close()
+    with pytest.raises(LinkSpecError):
+        parse_spec("tcp-listen://127.0.0.1")
