@@ -5,6 +5,7 @@
 
 | stage                                  | group     | rate    |
 |----------------------------------------|-----------|---------|
+| fleet radio (commands, ACKs, telemetry) | fast      | 1 kHz   |
 | sensor drivers (baro, compass, GNSS)    | fast      | 1 kHz   |
 | attitude estimate (IMU, compass)        | attitude  | 500 Hz  |
 | altitude and N/E position estimates     | control   | 100 Hz  |
@@ -38,10 +39,14 @@ from firmware_ref.estimation import (
 )
 from firmware_ref.fc_link import FAULT_BITS as FC_FAULT_BITS
 from firmware_ref.fc_link import MspFcLink
-from firmware_ref.hal import Uart
+from firmware_ref.fc_mavlink import MavlinkFcLink
+from firmware_ref.hal import Nvs, Radio, Uart
 from firmware_ref.params import Params
+from firmware_ref.radio import RadioEndpoint
 from firmware_ref.scheduler import Scheduler
 from protocol.fleet import HEALTH_BITS
+
+FC_PROTOCOLS = ("msp", "mavlink")
 
 BARO_FAULT = HEALTH_BITS["BARO_FAULT"]
 
@@ -121,8 +126,18 @@ class Firmware:
     """The ESP32's flight logic, advanced one tick at a time by ``tick(now_us)``."""
 
     def __init__(
-        self, params: Params | None = None, hal: SensorHal | None = None, fc: Uart | None = None
+        self,
+        params: Params | None = None,
+        hal: SensorHal | None = None,
+        fc: Uart | None = None,
+        fc_protocol: str = "msp",
+        radio: Radio | None = None,
+        nvs: Nvs | None = None,
     ) -> None:
+        """``hal``: the sensor buses; ``fc``: the flight controller's UART, spoken to in
+        ``fc_protocol`` (``msp`` for Betaflight, ``mavlink`` for INAV/ArduPilot); ``radio`` and
+        ``nvs``: ESP-NOW and the storage holding the fleet key and boot epoch (both or
+        neither)."""
         self.params = p = params if params is not None else Params()
         self.scheduler = s = Scheduler.from_params(p)
         for group in ("attitude", "control", "link", "slow"):
@@ -130,7 +145,13 @@ class Firmware:
                 raise ValueError(f"the firmware needs the rate group {group!r}")
         self._gravity = fx.from_float(p["vehicle.gravity"])
         self.sensors = Sensors(self._gravity)
-        self.fc_link = None if fc is None else MspFcLink(fc, p, s.groups["link"].rate_hz)
+        if fc_protocol not in FC_PROTOCOLS:
+            raise ValueError(f"FC protocol {fc_protocol!r}: choose {' or '.join(FC_PROTOCOLS)}")
+        link_cls = MspFcLink if fc_protocol == "msp" else MavlinkFcLink
+        self.fc_link = None if fc is None else link_cls(fc, p, s.groups["link"].rate_hz)
+        if (radio is None) != (nvs is None):
+            raise ValueError("radio and nvs: give both (the fleet key and epoch live in NVS)")
+        self.radio = None if radio is None else RadioEndpoint(radio, nvs, p)
         self.attitude = (
             make_attitude_estimator(p, s.dt_us("attitude"))
             if self.fc_link is None
@@ -159,6 +180,8 @@ class Firmware:
         """One tick of the 1 kHz loop; returns the flight controller's command."""
         s = self.scheduler
         attitude, control, link, slow = self._due[s.ticks % s.cycle]
+        if self.radio is not None:  # fleet commands in, ACKs and telemetry out
+            self.radio.update(now_us, self)
         if self.drivers is not None or self.fc_link is not None:
             self.acquire(now_us)
         if attitude:

@@ -201,20 +201,22 @@ class _InlineFc:
 
 class _VirtualFc:
     """``--fc virtual``: the virtual F411 behind a simulated UART at ``fc.baud``, speaking MSP
-    to the firmware's FC link, measuring the IMU itself."""
+    (or, ``virtual-mavlink``, MAVLink) to the firmware's FC link, measuring the IMU itself."""
 
     measures_imu = True
     realtime = False
 
-    def __init__(self, params: Params, clock: SimClock, seed: int) -> None:
+    def __init__(self, params: Params, clock: SimClock, seed: int, protocol: str = "msp") -> None:
         from sim_bridge.flight_controller import F411Config, VirtualF411
 
         baud = params["fc.baud"]
+        self.protocol = protocol
         self.line = UartLink(clock, host_baud=baud, device_baud=baud)
         self.uart = self.line.host
         # the scenario's t = 0 is taken as well after power-on: Betaflight's 5 s boot grace
         # has passed
-        self.fc = VirtualF411(self.line.device, params, F411Config(boot_grace_s=0.0), seed=seed)
+        config = F411Config(boot_grace_s=0.0, protocol=protocol)
+        self.fc = VirtualF411(self.line.device, params, config, seed=seed)
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
         b = plant.battery
@@ -285,7 +287,7 @@ class _SitlFc:
         self.sitl.close()
 
 
-FC_MODES = ("virtual", "inline", "betaflight-sitl")
+FC_MODES = ("virtual", "virtual-mavlink", "inline", "betaflight-sitl")
 
 
 def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, world: World):
@@ -297,6 +299,8 @@ def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, w
         if config.fc_pty:
             return _PtyFc(params, clock, config.seed, config.announce)
         return _VirtualFc(params, clock, config.seed)
+    if config.fc == "virtual-mavlink":
+        return _VirtualFc(params, clock, config.seed, protocol="mavlink")
     if config.fc == "betaflight-sitl":
         return _SitlFc(params, config.sitl_host, world, config.sitl_ports)
     raise ValueError(f"flight controller {config.fc!r}: choose {', '.join(FC_MODES)}")
@@ -407,7 +411,7 @@ def run(config: SilConfig) -> SilResult:
 
 def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log,
          faults):  # fmt: skip
-    fw = Firmware(params, hal=hal, fc=fc_uart)
+    fw = Firmware(params, hal=hal, fc=fc_uart, fc_protocol=getattr(fc, "protocol", "msp"))
     inline = fc.uart is None
     commands = sorted(scenario.commands, key=lambda c: c[0])
     ticks = round(scenario.duration_s * 1e6 / TICK_US)

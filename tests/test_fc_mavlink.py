@@ -23,7 +23,7 @@ from firmware_ref.fc_mavlink import (
     GCS_SYSTEM_ID,
     MavlinkFcLink,
 )
-from firmware_ref.firmware import FcCommand, Firmware, Sensors
+from firmware_ref.firmware import FcCommand, Sensors
 from firmware_ref.params import Params
 from protocol import mavlink as mav
 from sim_bridge import sil
@@ -372,49 +372,23 @@ def test_the_fcs_rx_loss_failsafe_when_the_overrides_stop():
 # -- the whole SIL through MAVLink ------------------------------------------------------------
 
 
-class VirtualMavlinkFc:
-    """As ``sil._VirtualFc``, with the F411 in its MAVLink mode."""
-
-    measures_imu = True
-    realtime = False
-
-    def __init__(self, params, clock, seed):
-        baud = params["fc.baud"]
-        self.line = UartLink(clock, host_baud=baud, device_baud=baud)
-        self.uart = self.line.host
-        config = F411Config(boot_grace_s=0.0, protocol="mavlink")
-        self.fc = VirtualF411(self.line.device, params, config, seed=seed)
-
-    def pwm(self, now_us, cmd, fw, rates, f_body, plant):
-        b = plant.battery
-        return self.fc.step(now_us, rates, f_body, (b.voltage, b.current_a, b.mah_drawn))
-
-    def metrics(self):
-        return {}
-
-
-def mavlink_firmware(params=None, hal=None, fc=None):
-    """Firmware flying through MavlinkFcLink (until firmware.py chooses it itself)."""
-    fw = Firmware(params, hal=hal, fc=fc)
-    if fc is not None:
-        fw.fc_link = MavlinkFcLink(fc, fw.params, fw.scheduler.groups["link"].rate_hz)
-        fw.attitude = fw.fc_link.attitude
-    return fw
-
-
-def test_the_sil_hovers_through_mavlink(monkeypatch):
+def test_the_sil_hovers_through_mavlink():
     made = []
-    if "virtual-mavlink" not in sil.FC_MODES:
+    real = sil.make_flight_controller
 
-        def make_fc(config, params, clock, world):
-            made.append(VirtualMavlinkFc(params, clock, config.seed))
-            return made[-1]
+    def make_fc(*args):  # keep the flight controller for a look after the run
+        made.append(real(*args))
+        return made[-1]
 
-        monkeypatch.setattr(sil, "make_flight_controller", make_fc)
-        monkeypatch.setattr(sil, "Firmware", mavlink_firmware)
-    r = sil.run(
-        SilConfig(scenario="hover", sensors="chips", fc="virtual-mavlink", seed=1, duration_s=14)
-    )
+    sil.make_flight_controller, saved = make_fc, sil.make_flight_controller
+    try:
+        r = sil.run(
+            SilConfig(
+                scenario="hover", sensors="chips", fc="virtual-mavlink", seed=1, duration_s=14
+            )
+        )
+    finally:
+        sil.make_flight_controller = saved
     m = r.metrics
     assert not m["crashed"] and m["health_events"] == []
     assert [mode for _, mode in r.mode_changes] == ["DISARMED", "ARMED", "TAKEOFF", "HOLD"]
@@ -422,6 +396,5 @@ def test_the_sil_hovers_through_mavlink(monkeypatch):
     # HEARTBEAT, so the climb starts up to a second behind the take-off ramp and the
     # altitude loop's integrator carries more of it into the hold
     assert m["altitude_error_rms_m"] < 0.2 and m["altitude_error_max_m"] < 0.3
-    if made:
-        fc = made[0].fc
-        assert fc.armed and fc.rc_frames > 500 and fc.overrides_refused == 0
+    fc = made[0].fc
+    assert fc.armed and fc.rc_frames > 500 and fc.overrides_refused == 0
