@@ -90,6 +90,27 @@ def build_parser() -> argparse.ArgumentParser:
         "firmware opens it by path through pyserial",
     )  # fmt: skip
     sil.add_argument(
+        "--fleet", type=_positive_int, metavar="N",
+        help="fly N drones with the ground ESP32 on a simulated ESP-NOW air, in real time, for "
+        "corequad-gs to command (its serial side is printed; see --serial, --key)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--serial", default="pty", metavar="LINK",
+        help="--fleet: the ground relay's USB serial: pty (default) or "
+        "tcp-listen://127.0.0.1:PORT (for pyserial's socket://127.0.0.1:PORT)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--key", metavar="FILE", help="--fleet: the fleet key file (corequad-gs keygen)"
+    )
+    sil.add_argument(
+        "--insecure", action="store_true",
+        help="--fleet: run the drones with the published insecure key (no --key)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--air-loss", type=float, default=0.0, metavar="P",
+        help="--fleet: the air's packet loss probability (default 0)",
+    )  # fmt: skip
+    sil.add_argument(
         "--sitl-host", default="127.0.0.1", metavar="HOST",
         help="--fc betaflight-sitl: where SITL runs (default 127.0.0.1)",
     )  # fmt: skip
@@ -560,6 +581,9 @@ def _assignment(text: str) -> tuple[str, object]:
 def cmd_sil(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    if args.fleet is not None:
+        return _sil_fleet(args)
+
     from sim_bridge.sil import SilConfig, run
 
     config = SilConfig(
@@ -611,6 +635,49 @@ def cmd_sil(args: argparse.Namespace) -> int:
         written.append(Path(args.record))
     for path in written:
         print(f"wrote {path}")
+    return 0
+
+
+def _sil_fleet(args: argparse.Namespace) -> int:
+    """``sil --fleet N``: the simulated fleet in real time until Ctrl-C or --duration."""
+    from protocol.fleet import parse_key_file
+    from sim_bridge.fleet_sil import FleetConfig, FleetSil
+
+    if (args.key is None) == (not args.insecure):
+        raise JobError("--fleet needs the fleet key: --key FILE (corequad-gs keygen), or "
+                       "--insecure on both the simulator and corequad-gs")  # fmt: skip
+    key = None
+    if args.key is not None:
+        try:
+            with open(args.key, encoding="utf-8") as f:
+                key = parse_key_file(f.read())
+        except (OSError, ValueError) as exc:
+            raise JobError(f"fleet key {args.key}: {exc}") from None
+    if not 0.0 <= args.air_loss <= 1.0:
+        raise JobError(f"--air-loss {args.air_loss}: a probability in [0, 1]")
+    config = FleetConfig(drones=args.fleet, seed=args.seed, serial=args.serial, key=key,
+                         loss=args.air_loss, overrides=dict(args.set))  # fmt: skip
+    try:
+        sim = FleetSil(config, announce=lambda line: print(line, flush=True))
+    except (OSError, ValueError) as exc:
+        raise JobError(str(exc)) from None
+    print(f"{args.fleet} drones on the ground, ids 1..{args.fleet}, in real time; Ctrl-C ends",
+          flush=True)  # fmt: skip
+    try:
+        sim.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+    j = sim.jitter()
+    from protocol.fleet import MODE_NAMES
+
+    p99 = j.get("tick_jitter_p99_us")
+    print(f"stopped after {sim.ticks / 1000:.1f} s; tick jitter p99 {p99} µs, "
+          f"{j.get('missed_ticks')} missed ticks")  # fmt: skip
+    for d in sim.snapshot():
+        print(f"  drone {d['id']}: {MODE_NAMES.get(d['mode'], d['mode'])}, position "
+              f"{d['position_ned_m']}{', CRASHED' if d['crashed'] else ''}")  # fmt: skip
     return 0
 
 

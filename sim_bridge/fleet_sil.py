@@ -17,6 +17,7 @@ ground station must then be told too (``--insecure``).
 
 from __future__ import annotations
 
+import gc
 import math
 import threading
 from collections.abc import Callable, Mapping
@@ -190,8 +191,15 @@ class FleetSil:
     def run(self, duration_s: float | None = None) -> None:
         """Step until ``duration_s`` of simulated time (None: until :meth:`stop`)."""
         end = None if duration_s is None else self.ticks + round(duration_s * 1e6 / TICK_US)
-        while not self._stop.is_set() and (end is None or self.ticks < end):
-            self.step()
+        paused = self.pacer is not None and gc.isenabled()
+        if paused:
+            gc.disable()  # a collection pause is a late tick
+        try:
+            while not self._stop.is_set() and (end is None or self.ticks < end):
+                self.step()
+        finally:
+            if paused:
+                gc.enable()
 
     def stop(self) -> None:
         self._stop.set()
