@@ -1,0 +1,121 @@
+"""Fleet link figures: command round trips through the whole chain, and the largest fleet
+the SIL holds in real time on one core.
+
+Round trip: the ground station's fleet API (``GroundStation.command``) → its serial link
+(pyserial ``socket://`` to the relay's TCP side) → the ground relay's firmware → the simulated
+ESP-NOW air → each drone's radio endpoint and commander → the ACK back the same way. The
+fleet SIL runs in real time in a thread of the same process; PING to all five drones,
+repeatedly, with 0 % and with 30 % of the air's packets lost.
+
+Fleet size: the byte-level fleet SIL stepped as fast as it goes (no pacing) with every drone
+hovering at 2 m; real-time factor against the number of drones. In real time the fleet also
+needs the ground station and the pacer's margin, so the largest fleet is the largest N whose
+factor is at least 1.25.
+
+    python bench/fleet.py [--rounds 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+import numpy as np
+
+from groundstation.fleet import Fleet
+from groundstation.link import GroundStation, RelayLink
+from protocol import fleet as fp
+from sim_bridge.fleet_sil import FleetConfig, FleetSil
+
+KEY = fp.generate_key(bytes(range(32)))
+HEADROOM = 1.25
+
+
+def round_trips(rounds: int, loss: float) -> list[float]:
+    sim = FleetSil(FleetConfig(drones=5, seed=1, serial="tcp-listen://127.0.0.1:0", key=KEY,
+                               loss=loss, spin_us=200))  # fmt: skip
+    thread = threading.Thread(target=sim.run, daemon=True)
+    thread.start()
+    gs = GroundStation(RelayLink(sim.where), Fleet(KEY))
+    rtts: list[float] = []
+    try:
+        gs.open()
+        if not gs.run_until(lambda: len(gs.fleet.known()) == 5, 10.0):
+            raise RuntimeError("the five drones were not heard")
+        for _ in range(rounds):
+            handle = gs.command(fp.Command(fp.PING), "all", timeout=3.0)
+            gs.run_until(lambda h=handle: h.done, 4.0)
+            rtts += [r.rtt_s for r in handle.results.values() if r.ok and r.rtt_s is not None]
+            gs.run_for(0.05)
+    finally:
+        gs.close()
+        sim.stop()
+        thread.join(5)
+        sim.close()
+    return rtts
+
+
+def hover_rtf(drones: int, seconds: float = 4.0) -> float:
+    # no ground station here: the link-loss failsafe holds each drone where it is (still
+    # flying, which is what is measured) and would land it only after the hold
+    sim = FleetSil(FleetConfig(drones=drones, seed=2, serial="tcp-listen://127.0.0.1:0",
+                               key=KEY, realtime=False,
+                               overrides={"cmd.link_loss_land_ms": 600_000}))  # fmt: skip
+    try:
+        sim.run(2.0)  # the sensors start (baro reference, GNSS handshake and fix)
+        for d in sim.drones:  # straight to each commander: the radio is not what is measured
+            d.firmware.commander.arm()
+        sim.run(0.2)
+        for d in sim.drones:
+            d.firmware.commander.takeoff(2.0)
+        sim.run(5.0)  # climbing to 2 m
+        t0 = time.perf_counter()
+        sim.run(seconds)
+        wall = time.perf_counter() - t0
+        airborne = sum(d.plant.position()[2] < -0.5 for d in sim.drones)
+        if airborne < drones:
+            print(f"  (only {airborne} of {drones} drones airborne)")
+        return seconds / wall
+    finally:
+        sim.close()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=40, help="PING rounds per loss setting")
+    args = ap.parse_args()
+    print(f"python {sys.version.split()[0]}")
+    results = {}
+    for loss in (0.0, 0.3):
+        rtt = np.array(round_trips(args.rounds, loss)) * 1000
+        results[loss] = rtt
+        print(f"round trip to 5 drones, {loss:.0%} loss: {len(rtt)} ACKs of {5 * args.rounds}, "
+              f"p50 {np.percentile(rtt, 50):.1f} ms, p99 {np.percentile(rtt, 99):.1f} ms, "
+              f"max {rtt.max():.1f} ms")  # fmt: skip
+    print(
+        f"p99 30 % / 0 %: {np.percentile(results[0.3], 99) / np.percentile(results[0.0], 99):.2f}"
+    )
+    rtf = {}
+    n = 1
+    while True:
+        rtf[n] = hover_rtf(n)
+        print(f"fleet SIL, {n:2d} drones hovering: {rtf[n]:5.2f}x real time "
+              f"(per drone {rtf[n] * n:5.2f}x)")  # fmt: skip
+        if rtf[n] < HEADROOM or n >= 32:
+            break
+        n *= 2
+    ok = [k for k, v in rtf.items() if v >= HEADROOM]
+    # between the last size that held and the first that did not, by the per-drone cost
+    per_drone = rtf[1]
+    largest = int(per_drone / HEADROOM) if ok else 0
+    print(
+        f"largest fleet in real time on one core (factor >= {HEADROOM}): about {largest} "
+        f"drones (measured sizes that held: {ok}); one drone alone: {rtf[1]:.1f}x"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
