@@ -77,11 +77,12 @@ What is modelled
   ``GaussianStream``), quantised to 16.4 LSB per °/s and 2048 LSB/g, saturating at int16,
   in Betaflight's body frame (X forward, Y left, Z up; +1 g on Z when level).
 - **Estimation and control**: ``firmware_ref.estimation.make_attitude_estimator`` every
-  ``angle_every`` ticks (500 Hz) on the IMU samples averaged over that interval (as
-  Betaflight's IMU task averages the gyro), no magnetometer (yaw integrates the gyro from 0
-  at boot); ``firmware_ref.control.AttitudeController``'s roll and pitch PIDs at 500 Hz and
-  ``RateController`` at 1 kHz with the gains of ``firmware_ref.params.Params``; the yaw stick
-  is a rate setpoint (Betaflight's angle mode levels roll and pitch only).
+  ``attitude_every`` ticks (100 Hz: Betaflight's ``TASK_ATTITUDE`` runs
+  ``imuUpdateAttitude`` at ``TASK_PERIOD_HZ(100)``) on the IMU samples averaged over that
+  interval (as Betaflight's IMU task averages the gyro), no magnetometer (yaw integrates the
+  gyro from 0 at boot); ``firmware_ref.control.AttitudeController``'s roll and pitch PIDs
+  at 500 Hz and ``RateController`` at 1 kHz with the gains of ``firmware_ref.params.Params``;
+  the yaw stick is a rate setpoint (Betaflight's angle mode levels roll and pitch only).
 - **Motors**: ``firmware_ref.mixer.mix`` in thesis order (m1 front-left, m2 front-right,
   m3 rear-right, m4 rear-left) over the armed output range [idle, 1]: collective
   u = idle + (1 − idle)·clamp((µs − 1050)/950, 0, 1) with idle 0.055 (DShot idle 5.5 %),
@@ -305,7 +306,8 @@ class F411Config:
     landing_jolt_g: float = 2.0  # touchdown: |acc| at or above this during stage 2
     imu_noise_scale: float = 1.0  # × table 4.1 amplitudes
     attitude_tau_s: float | None = 4.0  # 1 / imu_dcm_kp (0.25 /s, armed)
-    angle_every: int = 2  # ticks per estimator and angle-loop update (500 Hz)
+    angle_every: int = 2  # ticks per angle-loop update (500 Hz)
+    attitude_every: int = 10  # ticks per attitude estimate (Betaflight TASK_ATTITUDE, 100 Hz)
     rcmap: tuple[int, ...] = msp.DEFAULT_RCMAP  # AETR1234
     mode_ranges: tuple[tuple[int, int, int, int], ...] = ((0, 0, 1700, 2100), (1, 1, 1700, 2100))
     boxes: tuple[int, ...] = F411_BOXES
@@ -366,8 +368,10 @@ class F411Config:
             )
         if self.attitude_tau_s is not None and not self.attitude_tau_s > 0:
             raise ValueError(f"F411 config attitude_tau_s: {self.attitude_tau_s!r} is not > 0")
-        if not isinstance(self.angle_every, int) or self.angle_every < 1:
-            raise ValueError(f"F411 config angle_every: {self.angle_every!r} is not an int >= 1")
+        for name in ("angle_every", "attitude_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"F411 config {name}: {v!r} is not an int >= 1")
         if sorted(self.rcmap) != list(range(msp.RX_MAPPABLE_CHANNEL_COUNT)):
             raise ValueError(f"F411 config rcmap: {self.rcmap!r} is not a permutation of 0..7")
         if len(set(self.boxes)) != len(self.boxes) or not {0, 1} <= set(self.boxes):
@@ -580,13 +584,13 @@ class VirtualF411:
         self.variant = cfg.variant_info
         self.tick_us = tick_us
         self.imu = Mpu6000(seed, cfg.imu_noise_scale, tick_us)
-        est_dt = tick_us * cfg.angle_every
+        est_dt = tick_us * cfg.attitude_every
         est_params = params
         if cfg.attitude_tau_s is not None:
             alpha = cfg.attitude_tau_s / (cfg.attitude_tau_s + est_dt * 1e-6)
             est_params = Params({**dict(params), "est.comp_alpha": alpha})
         self.estimator = make_attitude_estimator(est_params, est_dt)
-        self.angle_loop = AttitudeController(params, est_dt)
+        self.angle_loop = AttitudeController(params, tick_us * cfg.angle_every)
         self.rate_loop = RateController(params, tick_us)
         self._idle_q = fx.from_float(cfg.motor_idle)
         self._span_q = fx.ONE - self._idle_q
@@ -606,7 +610,8 @@ class VirtualF411:
         self._recovery_us = cfg.failsafe_recovery_delay_s * 1e6
         self._throttle_low_delay_us = cfg.failsafe_throttle_low_delay_s * 1e6
         self._boot_grace_us = cfg.boot_grace_s * 1e6
-        self._acc_k = _ACC_Q16 / cfg.angle_every  # the estimator's input: mean acc, Q16
+        self._acc_k = _ACC_Q16 / cfg.attitude_every  # the estimator's input: mean acc, Q16
+        self._attitude_every = cfg.attitude_every
         self._rate_updates = (self.rate_loop.roll.update, self.rate_loop.pitch.update,
                               self.rate_loop.yaw.update)  # fmt: skip
         self._handlers = {
@@ -790,7 +795,7 @@ class VirtualF411:
         acs[1] += -acc[1]
         acs[2] += -acc[2]
         n = self._n_sum = self._n_sum + 1
-        if n >= self._angle_every:
+        if n >= self._attitude_every:
             k = self._acc_k
             self.estimator.update(
                 round(gs[0] / n), round(gs[1] / n), round(gs[2] / n),

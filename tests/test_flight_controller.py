@@ -647,7 +647,7 @@ def test_config_errors_name_the_value():
 # (pre-optimisation) implementation of VirtualF411.step. The plant, firmware_ref's PIDs,
 # estimator and mixer, and protocol.msp feed into it too: when one of them changes on
 # purpose, check the flight still passes the other tests here, then record the new value.
-CLOSED_LOOP_DIGEST = "780d23dd67deff28dc8a092cd993a097"
+CLOSED_LOOP_DIGEST = "47bf522ae36a7b9ab8e9dea3fbfef2e4"  # attitude estimate at 100 Hz
 
 
 def closed_loop_digest():
