@@ -85,12 +85,26 @@ POLL_CYCLE = (
     msp.MSP_RAW_IMU,
     msp.MSP_ANALOG,
 )
+# with fc.poll_motors (a bench run on a real FC: the simulated motors follow MSP_MOTOR)
+POLL_CYCLE_MOTORS = (
+    msp.MSP_ATTITUDE,
+    msp.MSP_MOTOR,
+    msp.MSP_RAW_IMU,
+    msp.MSP_MOTOR,
+    msp.MSP_STATUS,
+    msp.MSP_ATTITUDE,
+    msp.MSP_MOTOR,
+    msp.MSP_RAW_IMU,
+    msp.MSP_MOTOR,
+    msp.MSP_ANALOG,
+)
 # reply payload sizes for the budget (Betaflight 4.5 / master MSP_STATUS: 24 / 27 + extra)
 _REPLY_PAYLOAD = {
     msp.MSP_ATTITUDE: 6,
     msp.MSP_RAW_IMU: 18,
     msp.MSP_STATUS: 27,
     msp.MSP_ANALOG: 9,
+    msp.MSP_MOTOR: 16,
 }
 _V1_OVERHEAD = 6  # $ M dir size cmd ... ck
 _STICK_MID = 1500
@@ -176,6 +190,7 @@ class MspFcLink:
         self._timeout_us = p["fc.reply_timeout_ms"] * 1000
         self._lost_us = p["fc.lost_ms"] * 1000
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
+        self._cycle = POLL_CYCLE_MOTORS if p["fc.poll_motors"] else POLL_CYCLE
         self._polls_per_tick = self._poll_rate(p) / self.link_hz
         self.budget_limits = (p["fc.request_share"], p["fc.line_share"])
         self._msp_rate = p["fc.msp_rate_hz"]
@@ -202,6 +217,7 @@ class MspFcLink:
         self.arming_flags = 0
         self.arming_flag_count = 0
         self.battery_v: int | None = None  # Q16 V
+        self.motor_us: tuple[int, ...] = ()  # MSP_MOTOR, with fc.poll_motors
         self._aux_arm: tuple[int, int, int] | None = None  # aux index, on µs, off µs
         self._aux_angle: tuple[int, int] | None = None  # aux index, on µs
         # link state
@@ -226,7 +242,7 @@ class MspFcLink:
         line = p["fc.line_share"] * p["fc.baud"] / 10.0
         tx_room = line - self.link_hz * (_V1_OVERHEAD + 2 * self._channels)
         rx_room = line - self.link_hz * _V1_OVERHEAD
-        by_line = min(tx_room / _V1_OVERHEAD, rx_room / _mean_reply())
+        by_line = min(tx_room / _V1_OVERHEAD, rx_room / _mean_reply(self._cycle))
         return max(0.0, min(by_fc, by_line))
 
     def budget(self) -> LinkBudget:
@@ -234,7 +250,7 @@ class MspFcLink:
         polls = self._polls_per_tick * self.link_hz
         rc_frame = _V1_OVERHEAD + 2 * self._channels
         tx = self.link_hz * rc_frame + polls * _V1_OVERHEAD
-        rx = self.link_hz * _V1_OVERHEAD + polls * _mean_reply()
+        rx = self.link_hz * _V1_OVERHEAD + polls * _mean_reply(self._cycle)
         return LinkBudget(
             float(self.link_hz),
             polls,
@@ -288,6 +304,8 @@ class MspFcLink:
             sensors.az = -fx.muldiv(az, g, lsb)
         elif cmd == msp.MSP_STATUS:
             self._on_status(f)
+        elif cmd == msp.MSP_MOTOR:
+            self.motor_us = tuple(f["motor"][:4])  # Betaflight's order, "external" µs
         elif cmd == msp.MSP_ANALOG:
             v = f.get("batteryVoltage")
             self.battery_v = (
@@ -350,9 +368,10 @@ class MspFcLink:
     def _next_poll(self, cmd) -> int:
         if bool(cmd.armed) != self.armed:
             return msp.MSP_STATUS
-        for _ in range(len(POLL_CYCLE)):
-            c = POLL_CYCLE[self._poll_i]
-            self._poll_i = (self._poll_i + 1) % len(POLL_CYCLE)
+        cycle = self._cycle
+        for _ in range(len(cycle)):
+            c = cycle[self._poll_i]
+            self._poll_i = (self._poll_i + 1) % len(cycle)
             if c not in self.unsupported:
                 return c
         return msp.MSP_STATUS
@@ -420,9 +439,9 @@ class MspFcLink:
         return bits
 
 
-def _mean_reply() -> float:
+def _mean_reply(cycle: tuple[int, ...] = POLL_CYCLE) -> float:
     """Mean bytes of a poll's reply over the poll cycle."""
-    return sum(_V1_OVERHEAD + _REPLY_PAYLOAD[c] for c in POLL_CYCLE) / len(POLL_CYCLE)
+    return sum(_V1_OVERHEAD + _REPLY_PAYLOAD[c] for c in cycle) / len(cycle)
 
 
 def _stick(us: int) -> int:

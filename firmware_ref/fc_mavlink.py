@@ -269,11 +269,15 @@ class MavlinkFcLink:
             sensors.ax = fx.muldiv(msg.xacc, g, 1000)
             sensors.ay = fx.muldiv(msg.yacc, g, 1000)
             sensors.az = fx.muldiv(msg.zacc, g, 1000)
+        elif name == "SERVO_OUTPUT_RAW":  # the FC's motor outputs (ArduPilot streams them)
+            self.motor_us = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
         elif name == "SYS_STATUS":
             mv = msg.voltage_battery
             if mv != mav.UINT16_MAX:
                 self.battery_v = fx.muldiv(mv, fx.ONE, 1000)
                 sensors.battery_v = self.battery_v
+
+    motor_us: tuple[int, ...] = ()  # SERVO_OUTPUT_RAW servo1..4 (µs), the FC's own order
 
     def _on_heartbeat(self, now_us: int, msg) -> None:
         self.stats["heartbeats"] += 1

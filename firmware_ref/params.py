@@ -239,6 +239,7 @@ _ALL = [
         8192,
         "MPU6000 acc_1G 2048 sent /4 (MSP_RAW_IMU); SITL 256",
     ),
+    _p("fc.poll_motors", False, "bool", 0, 1, "poll MSP_MOTOR (a bench run against a real FC)"),
     _p(
         "fc.reply_timeout_ms",
         100,

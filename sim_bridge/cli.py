@@ -81,8 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--fc", default="virtual", metavar="FC",
         help="the flight controller: virtual (default: the virtual F411 behind a simulated "
         "115200-baud UART, over MSP), inline (the attitude cascade inside the loop, as the "
-        "thesis's Simulink model), or betaflight-sitl (Betaflight's SITL build over UDP and "
-        "MSP on TCP, in real time; see docs/betaflight-sitl.md)",
+        "thesis's Simulink model), virtual-mavlink (the virtual F411 over MAVLink), "
+        "betaflight-sitl (Betaflight's SITL build over UDP and MSP on TCP, in real time; see "
+        "docs/betaflight-sitl.md), or msp:LINK / mavlink:LINK (an FC outside: a serial device "
+        "or URL, e.g. msp:/dev/ttyACM0; a real-time bench run)",
     )  # fmt: skip
     sil.add_argument(
         "--fc-pty", action="store_true",

@@ -287,7 +287,46 @@ class _SitlFc:
         self.sitl.close()
 
 
-FC_MODES = ("virtual", "virtual-mavlink", "inline", "betaflight-sitl")
+class _ExternalFc:
+    """``--fc msp:URL`` / ``mavlink:URL``: a flight controller outside the simulation (a real
+    F411 on a serial port, SITL's MSP port, INAV/ArduPilot), reached through a link spec
+    (``sim_bridge.links``). It measures its own IMU, which the plant cannot move, so this is a
+    bench run: the firmware identifies it, arms it and sends it the sticks in real time, and
+    the plant's motors follow what the FC reports it drives (MSP_MOTOR polled with
+    ``fc.poll_motors``; MAVLink SERVO_OUTPUT_RAW), in Betaflight's QUADX order for MSP."""
+
+    measures_imu = True
+    realtime = True
+
+    def __init__(self, params: Params, spec: str) -> None:
+        from sim_bridge.links import open_link
+
+        protocol, _, url = spec.partition(":")
+        if not url:
+            raise ValueError(f"--fc {spec!r}: give the FC's link, e.g. msp:/dev/ttyACM0 or "
+                             "msp:socket://127.0.0.1:5761")  # fmt: skip
+        self.protocol = protocol
+        if protocol == "msp":
+            params.update({"fc.poll_motors": True})
+        self.uart = open_link(url, baud=params["fc.baud"])
+        self.fw = None
+
+    def pwm(self, now_us, cmd, fw, rates, f_body, plant):
+        us = fw.fc_link.motor_us
+        if len(us) < 4:
+            return (0.0, 0.0, 0.0, 0.0)
+        if self.protocol == "msp":  # Betaflight M1 RR, M2 FR, M3 RL, M4 FL → thesis FL FR RR RL
+            us = (us[3], us[1], us[0], us[2])
+        return tuple(min(max((u - 1000) / 1000.0, 0.0), 1.0) for u in us[:4])
+
+    def metrics(self) -> dict[str, Any]:
+        return {}
+
+    def close(self) -> None:
+        self.uart.close()
+
+
+FC_MODES = ("virtual", "virtual-mavlink", "inline", "betaflight-sitl", "msp:URL", "mavlink:URL")
 
 
 def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, world: World):
@@ -303,6 +342,8 @@ def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, w
         return _VirtualFc(params, clock, config.seed, protocol="mavlink")
     if config.fc == "betaflight-sitl":
         return _SitlFc(params, config.sitl_host, world, config.sitl_ports)
+    if config.fc.startswith(("msp:", "mavlink:")):
+        return _ExternalFc(params, config.fc)
     raise ValueError(f"flight controller {config.fc!r}: choose {', '.join(FC_MODES)}")
 
 

@@ -106,3 +106,45 @@ def test_the_runner_flies_a_fake_betaflight_sitl_in_real_time():
     names = [name for _, name in r.mode_changes]
     assert names[:3] == ["DISARMED", "ARMED", "TAKEOFF"]  # armed over MSP on TCP, took off
     assert r.series["z"][-1] < -0.5 and not m["crashed"]  # in the air, climbing to 2 m
+
+
+class BenchFc(threading.Thread):
+    """A virtual F411 on a desk: MSP over a local TCP server, its IMU level and still."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.tcp = socket.socket()
+        self.tcp.bind(("127.0.0.1", 0))
+        self.tcp.listen(1)
+        self.stop = threading.Event()
+        self.fc = None
+
+    def run(self):
+        conn, _ = self.tcp.accept()
+        self.fc = VirtualF411(_SocketUart(conn), config=F411Config(boot_grace_s=0.0), seed=4)
+        t0 = time.perf_counter()
+        k = 0
+        while not self.stop.is_set():
+            now = time.perf_counter() - t0
+            while k * 1e-3 <= now:
+                self.fc.step(k * 1000, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665), (8.0, 1.0, 0.0))
+                k += 1
+            time.sleep(0.0005)
+        conn.close()
+
+
+def test_an_external_fc_over_msp_is_identified_armed_and_drives_the_motors():
+    bench = BenchFc()
+    bench.start()
+    port = bench.tcp.getsockname()[1]
+    try:
+        r = run(SilConfig(scenario="hover", sensors="chips", fc=f"msp:socket://127.0.0.1:{port}",
+                          seed=1, duration_s=3.0))  # fmt: skip
+    finally:
+        bench.stop.set()
+        bench.join(2)
+    assert bench.fc is not None and bench.fc.armed
+    assert [name for _, name in r.mode_changes][:3] == ["DISARMED", "ARMED", "TAKEOFF"]
+    late = r.series["t"] > 2.0
+    assert r.series["m1"][late].max() > 0.05  # the motors the FC reports it drives
+    assert r.metrics["missed_ticks"] < 300  # paced in real time
