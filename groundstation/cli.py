@@ -5,7 +5,8 @@ Subcommands:
   send     send one command to a drone or to all, and report each drone's answer
   status   listen for a moment and print the fleet table
 
-The console and the MAVLink gateway join as their issue lands.
+  console  the interactive console (Textual)
+  gateway  present every drone to MAVLink ground stations (QGroundControl, MAVProxy)
 Errors are one line on stderr: exit 2 for a bad command line, 1 for a failed job (``send``:
 also when any drone refused or did not answer). ``send`` and ``status`` append to the fleet
 log (``--log``, default ``corequad-fleet.jsonl`` in the working directory).
@@ -295,6 +296,20 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     status.set_defaults(func=cmd_status)
+
+    from groundstation import console
+
+    con = sub.add_parser(
+        "console",
+        help="the interactive console: a live fleet table, a command line, ABORT ALL on F1",
+        description=(
+            "An interactive console (Textual): the live table of drones, a command line with "
+            "history and completion (takeoff 2 --alt 3, land all, abort all, goto 1 10 0 -2, "
+            "arm, disarm, status), a log pane of command results; F1 sends ABORT to all."
+        ),
+    )
+    console.add_arguments(con)
+    con.set_defaults(func=console.run_from_args)
     return parser
 
 
