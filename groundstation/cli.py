@@ -310,6 +310,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     console.add_arguments(con)
     con.set_defaults(func=console.run_from_args)
+
+    from groundstation import gateway
+
+    gw = sub.add_parser(
+        "gateway",
+        help="present every drone to MAVLink ground stations as its own system",
+        description=(
+            "Present every drone to MAVLink ground stations (QGroundControl, MAVProxy) as its "
+            "own system id: HEARTBEAT, GLOBAL_POSITION_INT, ATTITUDE, SYS_STATUS, GPS_RAW_INT; "
+            "COMMAND_LONG take-off, land and arm/disarm are answered with COMMAND_ACK after "
+            "the drone's own ACK; everything is written to a .tlog."
+        ),
+    )
+    gateway.add_arguments(gw)
+    gw.set_defaults(func=gateway.run_from_args)
     return parser
 
 

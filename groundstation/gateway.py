@@ -1,0 +1,1094 @@
+"""The MAVLink gateway: every drone of the fleet as its own MAVLink system.
+
+``corequad-gs gateway --mavlink udpout:127.0.0.1:14550`` lets MAVLink ground stations
+(QGroundControl, MAVProxy, pymavlink scripts) watch and command the fleet. It drives a
+:class:`groundstation.link.GroundStation` and speaks MAVLink 2 (common dialect, through
+:mod:`protocol.mavlink` and pymavlink) on one or more UDP endpoints.
+
+Identity: drone ``N`` of the fleet is MAVLink system ``N`` (1..254), component
+MAV_COMP_ID_AUTOPILOT1, each with its own sequence counter. A drone is presented once its
+mode is known (first TELEMETRY or HEARTBEAT) and for as long as it is not silent
+(``groundstation.fleet.SILENT_AFTER_S``): a drone the fleet stops hearing stops
+heartbeating, so the ground station shows the link lost.
+
+What each system sends (``rate_hz``, default 5 Hz, for all but HEARTBEAT):
+
+- HEARTBEAT at 1 Hz: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_GENERIC; ``base_mode`` =
+  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, plus MAV_MODE_FLAG_SAFETY_ARMED in every mode but
+  DISARMED; ``custom_mode`` = the fleet mode code (``protocol.fleet.MODE_NAMES``);
+  ``system_status`` STANDBY on the ground (DISARMED, ARMED, LANDED), ACTIVE flying
+  (TAKEOFF, HOLD, GOTO, LAND, MISSION), CRITICAL in ABORT and FAILSAFE, UNINIT for a mode
+  this version does not know.
+- From the latest TELEMETRY, while it is younger than ``TELEMETRY_STALE_S``:
+  ATTITUDE (rad; the telemetry has no body rates: sent as 0), LOCAL_POSITION_NED (the
+  drone's home frame, m and m/s), SYS_STATUS (battery mV; remaining % or -1 when unknown;
+  current -1; sensor bitmaps from the health flags, :data:`HEALTH_SENSORS`;
+  ``drop_rate_comm`` from the link quality the ground station measures), GPS_RAW_INT
+  (fix type and satellites; the telemetry carries no raw fix, so lat/lon/alt are the fused
+  position, or 0 without a home or a 2D/3D fix; eph/epv unknown) and, once the drone's
+  HEARTBEAT has given a geodetic home, GLOBAL_POSITION_INT (home + NED offset, see
+  :func:`ned_to_geodetic`; ``relative_alt`` = -down; velocities NED cm/s; heading = yaw).
+
+Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
+
+- MAV_CMD_NAV_TAKEOFF → fleet TAKEOFF, param7 = metres above home (the fleet's take-off
+  altitude; NaN = the drone's default ``cmd.takeoff_alt``; 0, negative or not finite:
+  DENIED at once); params 1–6 ignored.
+- MAV_CMD_NAV_LAND → fleet LAND (land where it is: the location params are ignored).
+- MAV_CMD_COMPONENT_ARM_DISARM → param1 1: ARM, 0: DISARM, anything else DENIED at once;
+  param2 (force) is ignored: the drone's own checks always apply.
+- any other command → COMMAND_ACK MAV_RESULT_UNSUPPORTED at once; COMMAND_INT →
+  MAV_RESULT_COMMAND_LONG_ONLY for the three above, else UNSUPPORTED.
+
+The COMMAND_ACK (from system N, to the requester's system and component) comes after the
+drone's own ACK (the fleet retries until then, up to ``command_timeout``):
+ACCEPTED/ALREADY_IN_MODE → MAV_RESULT_ACCEPTED; BUSY, NO_GNSS_FIX, STALE_COMMAND →
+MAV_RESULT_TEMPORARILY_REJECTED; UNSUPPORTED → MAV_RESULT_UNSUPPORTED; every other
+refusal → MAV_RESULT_DENIED; no ACK by the deadline → MAV_RESULT_FAILED; superseded by
+another command to the drone → MAV_RESULT_FAILED, except when the newer one is the same
+MAV_CMD from the same requester (its ACK answers both). ``result_param2`` carries the
+fleet ACK result code (``protocol.fleet.RESULT_NAMES``; 0 when there was no ACK). A refusal
+or failure is also told in a STATUSTEXT (warning) from that system, with the reason.
+A COMMAND_LONG repeated (same command and parameters, any ``confirmation``) while the first
+is pending starts nothing new: the pending one answers. ``target_system`` 0 addresses every
+drone the fleet knows, each answering as itself. A system id the fleet does not know gets
+no answer, as no MAVLink system is there (the ground station times out). Messages that
+claim to come from a presented system (our own traffic looped back) are ignored.
+
+Endpoints (``--mavlink``, repeatable; every outgoing frame goes to all of them):
+``udpout:HOST:PORT`` sends to HOST:PORT (QGroundControl listens on 14550) and takes
+replies from HOST's address only; ``udpin:HOST:PORT`` (alias ``udp:``) binds HOST:PORT
+and sends to every peer heard in the last ``PEER_TIMEOUT_S``. One MAVLink frame per
+datagram. IPv4 only. MAVLink carries no authentication: anyone who can reach an endpoint
+can command the fleet, so keep it on loopback or a trusted network.
+
+The ``.tlog`` (``--tlog``, default ``corequad-gateway.tlog``, appended): every frame sent
+and every message received, each preceded by its wall-clock time as an 8-byte big-endian
+count of µs since the UNIX epoch with the low two bits cleared (the link id, 0) — the
+format ``mavutil`` writes with ``setup_logfile`` (MAVProxy ``--logfile``) and reads back
+with ``mavutil.mavlink_connection("file.tlog")``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import select
+import socket
+import struct
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, BinaryIO
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from firmware_ref.params import PARAMS
+from groundstation.fleet import (
+    ACKED,
+    DEFAULT_TIMEOUT_S,
+    NO_ANSWER,
+    SUPERSEDED,
+    CommandHandle,
+    DroneResult,
+    DroneState,
+    describe_detail,
+    result_name,
+)
+from groundstation.link import GroundStation
+from protocol import fleet as fp
+from protocol import mavlink as mav
+
+__all__ = [
+    "COMPONENT_ID",
+    "DEFAULT_MAVLINK_URL",
+    "DEFAULT_RATE_HZ",
+    "DEFAULT_TLOG_PATH",
+    "HEALTH_SENSORS",
+    "HEARTBEAT_RATE_HZ",
+    "PEER_TIMEOUT_S",
+    "TELEMETRY_STALE_S",
+    "MavlinkEndpoint",
+    "MavlinkGateway",
+    "TlogWriter",
+    "add_arguments",
+    "fleet_command_for",
+    "heartbeat_for",
+    "mav_result_for",
+    "ned_to_geodetic",
+    "run_from_args",
+    "telemetry_messages",
+]
+
+COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+DEFAULT_MAVLINK_URL = "udpout:127.0.0.1:14550"  # QGroundControl's default UDP port
+DEFAULT_TLOG_PATH = "corequad-gateway.tlog"  # in the working directory
+DEFAULT_RATE_HZ = 5.0  # ATTITUDE, positions, SYS_STATUS, GPS_RAW_INT per drone
+HEARTBEAT_RATE_HZ = 1.0  # the MAVLink heartbeat rate
+TELEMETRY_STALE_S = 1.0  # older TELEMETRY (10 Hz nominal) is not re-sent as current
+PEER_TIMEOUT_S = 30.0  # udpin: a ground station not heard for this long gets nothing
+DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default
+MAX_RATE_HZ = 50.0
+_IDLE_WAIT_S = 0.02  # longest wait when the link gives no descriptor to wait on
+_MAX_DATAGRAMS = 256  # read per endpoint per step (no starvation of the rest of the loop)
+_STATUSTEXT_LEN = 50
+
+# WGS-84
+WGS84_A = 6378137.0
+WGS84_F = 1 / 298.257223563
+WGS84_E2 = WGS84_F * (2 - WGS84_F)
+
+_ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+_CUSTOM_FLAG = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_GROUND_MODES = frozenset({0, 1, 9})  # DISARMED, ARMED, LANDED
+_FLYING_MODES = frozenset({2, 3, 4, 5, 8})  # TAKEOFF, HOLD, GOTO, LAND, MISSION
+_CRITICAL_MODES = frozenset({6, 7})  # ABORT, FAILSAFE
+_SUPPORTED = frozenset(
+    {
+        mavlink2.MAV_CMD_NAV_TAKEOFF,
+        mavlink2.MAV_CMD_NAV_LAND,
+        mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+    }
+)
+_TEMPORARY = frozenset({fp.BUSY, fp.NO_GNSS_FIX, fp.STALE_COMMAND})
+
+_S = mavlink2
+_FC_SENSORS = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+)
+# Fleet health flag -> the SYS_STATUS sensor bits it marks unhealthy (the F411 holds the IMU)
+HEALTH_SENSORS = {
+    "BARO_FAULT": _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+    "MAG_FAULT": _S.MAV_SYS_STATUS_SENSOR_3D_MAG,
+    "GNSS_FAULT": _S.MAV_SYS_STATUS_SENSOR_GPS,
+    "FC_LINK_LOST": _FC_SENSORS,
+    "BATTERY_LOW": _S.MAV_SYS_STATUS_SENSOR_BATTERY,
+    "BATTERY_CRITICAL": _S.MAV_SYS_STATUS_SENSOR_BATTERY,
+    "ESTIMATOR_FAULT": _S.MAV_SYS_STATUS_AHRS
+    | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL,
+    "GEOFENCE_BREACH": _S.MAV_SYS_STATUS_GEOFENCE,
+    "FC_ARMING_BLOCKED": _S.MAV_SYS_STATUS_PREARM_CHECK,
+}
+_SENSORS_PRESENT = 0
+for _bits in HEALTH_SENSORS.values():
+    _SENSORS_PRESENT |= _bits
+# u-blox fixType (protocol.fleet.GNSS_FIX_NAMES) -> GPS_FIX_TYPE
+_FIX_TYPE = {
+    0: _S.GPS_FIX_TYPE_NO_FIX,
+    1: _S.GPS_FIX_TYPE_NO_FIX,  # dead reckoning only
+    2: _S.GPS_FIX_TYPE_2D_FIX,
+    3: _S.GPS_FIX_TYPE_3D_FIX,
+    4: _S.GPS_FIX_TYPE_3D_FIX,  # GNSS + dead reckoning
+    5: _S.GPS_FIX_TYPE_NO_FIX,  # time only
+}
+
+
+def _enum_name(enum: str, value: int) -> str:
+    entry = mavlink2.enums.get(enum, {}).get(value)
+    return entry.name if entry is not None else f"{enum}_{value}"
+
+
+def _clamp(value: float, lo: int, hi: int) -> int:
+    return max(lo, min(hi, round(value)))
+
+
+# -- geodesy ------------------------------------------------------------------------------
+
+
+def ned_to_geodetic(
+    home_lat_deg: float,
+    home_lon_deg: float,
+    home_alt_m: float,
+    north_m: float,
+    east_m: float,
+    down_m: float,
+) -> tuple[float, float, float]:
+    """(lat °, lon °, altitude m) of a point ``north_m``/``east_m``/``down_m`` from home.
+
+    A local flat-Earth conversion on the WGS-84 ellipsoid: the offsets are divided by the
+    radii of curvature at home (meridian M = a(1−e²)/W³ for north, prime vertical
+    N = a/W times cos φ for east, W = √(1 − e² sin² φ), both at the home's height), and the
+    altitude is home's minus ``down_m``. What the flat Earth ignores grows as the square of
+    the distance d from home: the tangent plane's rise above the ellipsoid, d²/2R (7 mm at
+    300 m, 8 cm at 1 km), and a straight east line's drift off the parallel, d²·tan φ/2R
+    (under 1 cm at 300 m at mid latitudes); plenty for a fleet flying in a field, not for
+    kilometres. Longitude wraps to −180…180°; latitude is clamped to ±90°."""
+    values = (home_lat_deg, home_lon_deg, home_alt_m, north_m, east_m, down_m)
+    names = ("home_lat_deg", "home_lon_deg", "home_alt_m", "north_m", "east_m", "down_m")
+    for name, value in zip(names, values, strict=True):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if not -90 <= home_lat_deg <= 90:
+        raise ValueError(f"home_lat_deg: {home_lat_deg!r} is outside -90..90")
+    phi = math.radians(home_lat_deg)
+    sin_phi = math.sin(phi)
+    w = math.sqrt(1 - WGS84_E2 * sin_phi * sin_phi)
+    meridian = WGS84_A * (1 - WGS84_E2) / w**3 + home_alt_m
+    normal = WGS84_A / w + home_alt_m
+    lat = home_lat_deg + math.degrees(north_m / meridian)
+    cos_phi = math.cos(phi)
+    lon = home_lon_deg
+    if cos_phi > 1e-9:  # at a pole every longitude is the same point
+        lon += math.degrees(east_m / (normal * cos_phi))
+    lon = (lon + 180.0) % 360.0 - 180.0
+    return max(-90.0, min(90.0, lat)), lon, home_alt_m - down_m
+
+
+# -- what each system sends -----------------------------------------------------------------
+
+
+def heartbeat_for(mode: int | None) -> mav.MAVLinkMessage:
+    """The HEARTBEAT of a drone in fleet mode ``mode`` (see the module doc)."""
+    if mode is None or mode not in fp.MODE_NAMES:
+        status, armed = mavlink2.MAV_STATE_UNINIT, False
+    elif mode in _GROUND_MODES:
+        status, armed = mavlink2.MAV_STATE_STANDBY, mode != 0
+    elif mode in _FLYING_MODES:
+        status, armed = mavlink2.MAV_STATE_ACTIVE, True
+    else:
+        assert mode in _CRITICAL_MODES
+        status, armed = mavlink2.MAV_STATE_CRITICAL, True
+    return mav.heartbeat(
+        type=mavlink2.MAV_TYPE_QUADROTOR,
+        autopilot=mavlink2.MAV_AUTOPILOT_GENERIC,
+        base_mode=_CUSTOM_FLAG | (_ARMED_FLAG if armed else 0),
+        custom_mode=0 if mode is None else mode,
+        system_status=status,
+    )
+
+
+def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage]:
+    """ATTITUDE, LOCAL_POSITION_NED, SYS_STATUS, GPS_RAW_INT and (with a home)
+    GLOBAL_POSITION_INT from the drone's latest TELEMETRY; [] without one. ``now``: the
+    fleet clock (for the link quality)."""
+    t = drone.telemetry
+    if t is None:
+        return []
+    boot_ms = t.uptime_ms
+    out = [
+        mav.attitude(
+            boot_ms,
+            math.radians(t.roll_cdeg / 100),
+            math.radians(t.pitch_cdeg / 100),
+            math.radians(t.yaw_cdeg / 100),
+        ),
+        mav.make_message(
+            "LOCAL_POSITION_NED",
+            time_boot_ms=boot_ms,
+            x=t.north_mm / 1000,
+            y=t.east_mm / 1000,
+            z=t.down_mm / 1000,
+            vx=t.vn_mm_s / 1000,
+            vy=t.ve_mm_s / 1000,
+            vz=t.vd_mm_s / 1000,
+        ),
+    ]
+    faulted = 0
+    for name in drone.health_flags:
+        faulted |= HEALTH_SENSORS.get(name, 0)
+    out.append(
+        mav.sys_status(
+            onboard_control_sensors_present=_SENSORS_PRESENT,
+            onboard_control_sensors_enabled=_SENSORS_PRESENT,
+            onboard_control_sensors_health=_SENSORS_PRESENT & ~faulted,
+            voltage_battery=min(t.battery_mv, mav.UINT16_MAX - 1),
+            battery_remaining=drone.battery_percent,
+            drop_rate_comm=(100 - drone.link_quality(now)) * 100,
+        )
+    )
+    home = drone.home
+    position = None
+    if home is not None:
+        position = ned_to_geodetic(*home, t.north_mm / 1000, t.east_mm / 1000, t.down_mm / 1000)
+    fix = _FIX_TYPE.get(t.gnss_fix, _S.GPS_FIX_TYPE_NO_FIX)
+    lat_e7 = lon_e7 = alt_mm = 0
+    if position is not None:
+        lat_e7 = _clamp(position[0] * 1e7, -900_000_000, 900_000_000)
+        lon_e7 = _clamp(position[1] * 1e7, -1_800_000_000, 1_800_000_000)
+        alt_mm = _clamp(position[2] * 1000, -(1 << 31), (1 << 31) - 1)
+    speed_cm_s = math.hypot(t.vn_mm_s, t.ve_mm_s) / 10
+    cog = None
+    if speed_cm_s >= 10:  # below 0.1 m/s the course is noise
+        cog = round(math.degrees(math.atan2(t.ve_mm_s, t.vn_mm_s)) * 100) % 36000
+    has_fix = fix >= _S.GPS_FIX_TYPE_2D_FIX
+    out.append(
+        mav.gps_raw_int(
+            boot_ms * 1000,
+            fix,
+            lat_e7 if has_fix else 0,
+            lon_e7 if has_fix else 0,
+            alt_mm if has_fix else 0,
+            vel=min(round(speed_cm_s), mav.UINT16_MAX - 1),
+            cog=cog,
+            satellites_visible=t.satellites,
+        )
+    )
+    if position is not None:
+        out.append(
+            mav.global_position_int(
+                boot_ms,
+                lat=lat_e7,
+                lon=lon_e7,
+                alt=alt_mm,
+                relative_alt=-t.down_mm,
+                vx=_clamp(t.vn_mm_s / 10, -32768, 32767),
+                vy=_clamp(t.ve_mm_s / 10, -32768, 32767),
+                vz=_clamp(t.vd_mm_s / 10, -32768, 32767),
+                hdg=t.yaw_cdeg % 36000,
+            )
+        )
+    return out
+
+
+# -- commands -------------------------------------------------------------------------------
+
+
+def fleet_command_for(command: int, params: Sequence[float]) -> fp.Command | int:
+    """The fleet command for a COMMAND_LONG (``command`` a MAV_CMD, ``params`` its seven
+    parameters), or the MAV_RESULT to answer at once (UNSUPPORTED, DENIED)."""
+    p = [float(x) for x in params] + [0.0] * (7 - len(params))
+    if command == mavlink2.MAV_CMD_NAV_TAKEOFF:
+        alt = p[6]
+        if math.isnan(alt):
+            alt = DEFAULT_TAKEOFF_ALT_M
+        alt_mm = round(alt * 1000) if math.isfinite(alt) else 0
+        if not 1 <= alt_mm <= 0x7FFFFFFF:
+            return mavlink2.MAV_RESULT_DENIED
+        return fp.Command.takeoff(alt_mm)
+    if command == mavlink2.MAV_CMD_NAV_LAND:
+        return fp.Command.land()
+    if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+        if p[0] == 1.0:
+            return fp.Command.arm()
+        if p[0] == 0.0:
+            return fp.Command.disarm()
+        return mavlink2.MAV_RESULT_DENIED
+    return mavlink2.MAV_RESULT_UNSUPPORTED
+
+
+def mav_result_for(result: DroneResult) -> int:
+    """The MAV_RESULT of a drone's final outcome (see the module doc)."""
+    if result.status == ACKED:
+        if result.ok:
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if result.result == fp.UNSUPPORTED:
+            return mavlink2.MAV_RESULT_UNSUPPORTED
+        if result.result in _TEMPORARY:
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        return mavlink2.MAV_RESULT_DENIED
+    return mavlink2.MAV_RESULT_FAILED  # no answer, superseded, cancelled
+
+
+@dataclass
+class _Request:
+    """One COMMAND_LONG waiting for one drone's ACK."""
+
+    requester: tuple[int, int]
+    command: int
+    params_key: bytes  # the float32 bits of the seven params (NaN-safe equality)
+    drone: int
+    handle: CommandHandle
+
+
+# -- transport and log ---------------------------------------------------------------------
+
+
+class MavlinkEndpoint:
+    """One UDP endpoint: ``udpout:HOST:PORT`` or ``udpin:HOST:PORT`` (``udp:`` = udpin).
+
+    The constructor only parses (``ValueError`` naming the URL); :meth:`open` makes the
+    socket (``OSError`` if it cannot bind or resolve). Sending and receiving never raise:
+    failures are counted in ``send_errors``."""
+
+    def __init__(self, url: str) -> None:
+        if not isinstance(url, str):
+            raise ValueError(f"MAVLink endpoint: expected a URL string, got {url!r}")
+        kind, _, rest = url.partition(":")
+        host, _, port_text = rest.rpartition(":")
+        kind = {"udp": "udpin"}.get(kind, kind)
+        try:
+            port = int(port_text)
+        except ValueError:
+            port = -1
+        lowest = 0 if kind == "udpin" else 1  # udpin port 0: any free port
+        if kind not in ("udpin", "udpout") or not host or not lowest <= port <= 65535:
+            raise ValueError(
+                f"MAVLink endpoint: expected udpout:HOST:PORT or udpin:HOST:PORT, got {url!r}"
+            )
+        self.url = url
+        self.kind = kind
+        self.host = host
+        self.port = port
+        self.sock: socket.socket | None = None
+        self._target: tuple[str, int] | None = None
+        self.peers: dict[tuple[str, int], float] = {}  # udpin: address -> last heard
+        self.sent_datagrams = 0
+        self.received_datagrams = 0
+        self.foreign_datagrams = 0  # udpout: from an address other than the target's
+        self.send_errors = 0
+
+    def open(self) -> None:
+        """Create (and for udpin bind) the socket; ``OSError`` says why it cannot."""
+        if self.sock is not None:
+            return
+        try:
+            infos = socket.getaddrinfo(self.host, self.port, socket.AF_INET, socket.SOCK_DGRAM)
+        except socket.gaierror as exc:
+            raise OSError(f"{self.url}: cannot resolve {self.host!r}: {exc}") from None
+        address = infos[0][4]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if self.kind == "udpin":
+                sock.bind(address)
+            else:
+                sock.bind(("127.0.0.1" if address[0].startswith("127.") else "0.0.0.0", 0))
+                self._target = (address[0], address[1])
+            sock.setblocking(False)
+        except OSError as exc:
+            sock.close()
+            raise OSError(f"{self.url}: {exc.strerror or exc}") from None
+        self.sock = sock
+
+    @property
+    def address(self) -> tuple[str, int] | None:
+        """The local (bound) address, once open."""
+        return None if self.sock is None else self.sock.getsockname()[:2]
+
+    def fileno(self) -> int:
+        return -1 if self.sock is None else self.sock.fileno()
+
+    def destinations(self, now: float) -> list[tuple[str, int]]:
+        if self._target is not None:
+            return [self._target]
+        for peer, heard in list(self.peers.items()):
+            if now - heard > PEER_TIMEOUT_S:
+                del self.peers[peer]
+        return list(self.peers)
+
+    def send(self, frame: bytes, now: float) -> int:
+        """Send one frame to every destination; returns how many took it."""
+        if self.sock is None:
+            return 0
+        sent = 0
+        for destination in self.destinations(now):
+            try:
+                self.sock.sendto(frame, destination)
+            except OSError:  # buffer full, unreachable: UDP promises nothing anyway
+                self.send_errors += 1
+                continue
+            sent += 1
+        self.sent_datagrams += sent
+        return sent
+
+    def receive(self, now: float) -> list[bytes]:
+        """The datagrams waiting (never blocks)."""
+        out: list[bytes] = []
+        if self.sock is None:
+            return out
+        for _ in range(_MAX_DATAGRAMS):
+            try:
+                data, peer = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # an ICMP error reported on the socket: nothing to read
+                continue
+            peer = peer[:2]
+            if self._target is not None and peer[0] != self._target[0]:
+                self.foreign_datagrams += 1
+                continue
+            if self._target is None:
+                self.peers[peer] = now
+            self.received_datagrams += 1
+            out.append(data)
+        return out
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def __repr__(self) -> str:
+        return f"MavlinkEndpoint({self.url!r}, {'open' if self.sock else 'closed'})"
+
+
+class TlogWriter:
+    """Appends MAVLink frames to a ``.tlog`` (module doc: 8-byte big-endian UNIX µs with
+    the low two bits cleared, then the frame). ``OSError`` if the file cannot be opened; a
+    failing write later is counted in ``write_errors`` and never raised."""
+
+    def __init__(self, path: str | os.PathLike[str] = DEFAULT_TLOG_PATH) -> None:
+        self.path = os.fspath(path)
+        directory = os.path.dirname(os.path.abspath(self.path))
+        os.makedirs(directory, exist_ok=True)
+        self._file: BinaryIO | None = open(self.path, "ab")  # noqa: SIM115
+        self.frames = 0
+        self.write_errors = 0
+
+    def write(self, frame: bytes, unix_s: float) -> None:
+        if self._file is None:
+            raise ValueError(f"tlog {self.path} is closed")
+        usec = max(0, int(unix_s * 1e6)) & ~3
+        try:
+            self._file.write(struct.pack(">Q", usec) + bytes(frame))
+        except OSError:
+            self.write_errors += 1
+            return
+        self.frames += 1
+
+    def flush(self) -> None:
+        if self._file is not None:
+            try:
+                self._file.flush()
+            except OSError:
+                self.write_errors += 1
+
+    def close(self) -> None:
+        if self._file is not None:
+            self.flush()
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
+
+    def __repr__(self) -> str:
+        return f"TlogWriter({self.path!r}, frames={self.frames})"
+
+
+def _link_fileno(link: Any) -> int | None:
+    """The relay link's descriptor to wait on, if it has one."""
+    fileno = getattr(link, "fileno", None)
+    if callable(fileno):
+        with contextlib.suppress(Exception):
+            fd = fileno()
+            return fd if isinstance(fd, int) and fd >= 0 else None
+    fd = getattr(link, "_fd", None)  # RelayLink keeps its port's descriptor here
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+# -- the gateway ----------------------------------------------------------------------------
+
+
+class _System:
+    """Schedule of one presented drone."""
+
+    __slots__ = ("next_heartbeat", "next_stream")
+
+    def __init__(self, now: float) -> None:
+        self.next_heartbeat = now
+        self.next_stream = now
+
+
+class MavlinkGateway:
+    """Presents the drones of ``gs.fleet`` as MAVLink systems on ``endpoints`` (module doc).
+
+    Drive it with :meth:`step` (which also steps the ground station) or :meth:`run`; not
+    thread-safe. ``tlog``: where every frame goes (``None``: no tlog). ``rate_hz``: the
+    telemetry streams' rate per drone; ``command_timeout``: seconds for a drone's ACK;
+    ``wall_clock``: UNIX seconds for the tlog; ``report``: called with one-line notices
+    (a new system, a refused command). Records ``mavlink_system`` and ``mavlink_command``
+    lines in the ground station's fleet log, if it has one."""
+
+    def __init__(
+        self,
+        gs: GroundStation,
+        endpoints: Iterable[MavlinkEndpoint],
+        *,
+        tlog: TlogWriter | None = None,
+        rate_hz: float = DEFAULT_RATE_HZ,
+        command_timeout: float = DEFAULT_TIMEOUT_S,
+        wall_clock: Callable[[], float] = time.time,
+        report: Callable[[str], None] | None = None,
+    ) -> None:
+        self.endpoints = list(endpoints)
+        if not self.endpoints:
+            raise ValueError("endpoints: at least one MAVLink endpoint is needed")
+        if (
+            isinstance(rate_hz, bool)
+            or not isinstance(rate_hz, (int, float))
+            or not (0 < rate_hz <= MAX_RATE_HZ)
+        ):
+            raise ValueError(
+                f"rate_hz: must be above 0 and at most {MAX_RATE_HZ:g}, got {rate_hz!r}"
+            )
+        if (
+            isinstance(command_timeout, bool)
+            or not isinstance(command_timeout, (int, float))
+            or not math.isfinite(command_timeout)
+            or command_timeout <= 0
+        ):
+            raise ValueError(f"command_timeout: must be a positive number, got {command_timeout!r}")
+        self.gs = gs
+        self.fleet = gs.fleet
+        self.tlog = tlog
+        self.rate_hz = float(rate_hz)
+        self.command_timeout = float(command_timeout)
+        self.wall_clock = wall_clock
+        self.report = report
+        # The codecs' own identity is never sent: every frame goes out through encode_as,
+        # as the drone it speaks for, with that system's own sequence counter.
+        self.codec = mav.MavlinkCodec(255, mavlink2.MAV_COMP_ID_MISSIONPLANNER)
+        self._decoders = {
+            id(ep): mav.MavlinkCodec(255, mavlink2.MAV_COMP_ID_MISSIONPLANNER)
+            for ep in self.endpoints
+        }
+        self.systems: dict[int, _System] = {}
+        self.pending: list[_Request] = []
+        self.sent: dict[str, int] = {}  # message type -> frames sent
+        self.received: dict[str, int] = {}  # message type -> messages received
+        self.ignored = 0  # received messages from a presented system id (a loop)
+        self.unknown_target = 0  # commands to a system id the fleet does not know
+        self.duplicates = 0  # repeated COMMAND_LONGs joined to the pending one
+
+    # -- running
+
+    def open(self) -> None:
+        """Open every endpoint (``OSError`` names the one that cannot)."""
+        for endpoint in self.endpoints:
+            endpoint.open()
+
+    def step(self, timeout: float = 0.0) -> None:
+        """Wait up to ``timeout`` s for the relay link or an endpoint (or until something is
+        due), then: step the ground station, take MAVLink input, answer finished commands,
+        send what is due."""
+        now = self.gs.clock()
+        if timeout > 0:
+            self._wait(now, timeout)
+        self.gs.step()
+        now = self.gs.clock()
+        self._receive(now)
+        self._resolve(now)
+        self._stream(now)
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    def run(
+        self, duration: float | None = None, should_stop: Callable[[], bool] | None = None
+    ) -> None:
+        """Step until ``duration`` seconds passed (``None``: for ever) or ``should_stop()``."""
+        end = None if duration is None else self.gs.clock() + duration
+        while should_stop is None or not should_stop():
+            now = self.gs.clock()
+            if end is not None and now >= end:
+                break
+            self.step(0.1 if end is None else max(0.0, min(0.1, end - now)))
+
+    def close(self) -> None:
+        """Close the endpoints and the tlog (not the ground station: its owner does)."""
+        for endpoint in self.endpoints:
+            endpoint.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    def _wait(self, now: float, timeout: float) -> None:
+        due = min(now + timeout, self.fleet.next_due(now))
+        for system in self.systems.values():
+            due = min(due, system.next_heartbeat, system.next_stream)
+        for drone in self.fleet.drones.values():
+            if drone.id not in self.systems and self._presentable(drone):
+                due = now
+        wait = max(0.0, due - now)
+        if wait <= 0:
+            return
+        fds = [ep.fileno() for ep in self.endpoints if ep.fileno() >= 0]
+        link_fd = _link_fileno(self.gs.link)
+        if link_fd is None:
+            wait = min(wait, _IDLE_WAIT_S)
+        else:
+            fds.append(link_fd)
+        try:
+            select.select(fds, [], [], wait)
+        except (OSError, ValueError):
+            time.sleep(min(wait, _IDLE_WAIT_S))
+
+    # -- sending
+
+    def _send(self, system: int, msg: mav.MAVLinkMessage, now: float) -> None:
+        frame = self.codec.encode_as(system, COMPONENT_ID, msg)
+        for endpoint in self.endpoints:
+            endpoint.send(frame, now)
+        if self.tlog is not None:
+            self.tlog.write(frame, self.wall_clock())
+        name = msg.get_type()
+        self.sent[name] = self.sent.get(name, 0) + 1
+
+    def _presentable(self, drone: DroneState) -> bool:
+        return drone.mode is not None and not drone.silent and 1 <= drone.id <= 254
+
+    def _stream(self, now: float) -> None:
+        period = 1.0 / self.rate_hz
+        for drone_id in self.fleet.known():
+            drone = self.fleet.drones[drone_id]
+            system = self.systems.get(drone_id)
+            if not self._presentable(drone):
+                if system is not None:
+                    del self.systems[drone_id]  # heartbeats stop: the GCS sees it lost
+                continue
+            if system is None:
+                system = self.systems[drone_id] = _System(now)
+                message = f"drone {drone_id}: MAVLink system {drone_id}"
+                self._note(message, "mavlink_system", drone=drone_id)
+            if now >= system.next_heartbeat:
+                self._send(drone_id, heartbeat_for(drone.mode), now)
+                system.next_heartbeat = _next(system.next_heartbeat, 1.0 / HEARTBEAT_RATE_HZ, now)
+            if now >= system.next_stream:
+                at = drone.telemetry_at
+                if at is not None and now - at <= TELEMETRY_STALE_S:
+                    for msg in telemetry_messages(drone, now):
+                        self._send(drone_id, msg, now)
+                system.next_stream = _next(system.next_stream, period, now)
+
+    def _note(self, message: str, event: str, *, quiet: bool = False, **fields: Any) -> None:
+        if self.gs.log is not None:
+            self.gs.log.write(event, message=message, **fields)
+        if self.report is not None and not quiet:
+            self.report(message)
+
+    # -- receiving
+
+    def _receive(self, now: float) -> None:
+        for endpoint in self.endpoints:
+            decoder = self._decoders[id(endpoint)]
+            for datagram in endpoint.receive(now):
+                for msg in decoder.parse_all(datagram):
+                    if self.tlog is not None:
+                        self.tlog.write(msg.get_msgbuf(), self.wall_clock())
+                    name = msg.get_type()
+                    self.received[name] = self.received.get(name, 0) + 1
+                    self._handle(msg, now)
+
+    def _handle(self, msg: mav.MAVLinkMessage, now: float) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src[0] in self.systems:
+            self.ignored += 1  # our own traffic come back (or a GCS with a drone's id)
+            return
+        name = msg.get_type()
+        if name not in ("COMMAND_LONG", "COMMAND_INT"):
+            return
+        if msg.target_component not in (0, COMPONENT_ID):
+            return  # a component these systems do not have
+        if msg.target_system == 0:
+            drones = self.fleet.known()
+        elif msg.target_system in self.fleet.drones:
+            drones = [msg.target_system]
+        else:
+            self.unknown_target += 1
+            return  # no such system here: nobody answers
+        if not drones:
+            return
+        command = msg.command
+        if name == "COMMAND_INT":
+            result = (
+                mavlink2.MAV_RESULT_COMMAND_LONG_ONLY
+                if command in _SUPPORTED
+                else mavlink2.MAV_RESULT_UNSUPPORTED
+            )
+            for drone in drones:
+                self._ack(drone, src, command, result, 0, now)
+            return
+        params = [getattr(msg, f"param{i}") for i in range(1, 8)]
+        params_key = struct.pack("<7f", *params)
+        cmd = fleet_command_for(command, params)
+        if isinstance(cmd, int):
+            for drone in drones:
+                self._ack(drone, src, command, cmd, 0, now)
+                if cmd == mavlink2.MAV_RESULT_DENIED:
+                    self._statustext(drone, f"{_cmd_name(command)}: invalid parameters", now)
+            return
+        fresh = []
+        for drone in drones:
+            if any(
+                r.drone == drone
+                and r.command == command
+                and r.requester == src
+                and r.params_key == params_key
+                for r in self.pending
+            ):
+                self.duplicates += 1  # a retransmission: the pending one will answer
+            else:
+                fresh.append(drone)
+        if not fresh:
+            return
+        handle = self.gs.command(cmd, fresh, timeout=self.command_timeout)
+        for drone in fresh:
+            self.pending.append(_Request(src, command, params_key, drone, handle))
+        self._note(
+            f"MAVLink {_cmd_name(command)} from {src[0]}:{src[1]} to {_ids(fresh)}",
+            "mavlink_command",
+            quiet=True,
+            command=_cmd_name(command),
+            requester=list(src),
+            drones=fresh,
+            fleet_command=cmd.command_name,
+            handle=handle.id,
+        )
+
+    # -- answering
+
+    def _resolve(self, now: float) -> None:
+        if not self.pending:
+            return
+        still: list[_Request] = []
+        finished: list[tuple[_Request, DroneResult]] = []
+        for request in self.pending:
+            result = request.handle.results.get(request.drone)
+            if result is None or not result.final:
+                still.append(request)
+            else:
+                finished.append((request, result))
+        self.pending = still
+        for request, result in finished:
+            if result.status == SUPERSEDED and any(
+                r.drone == request.drone
+                and r.command == request.command
+                and r.requester == request.requester
+                for r in self.pending
+            ):
+                continue  # the newer request for the same MAV_CMD will answer
+            code = mav_result_for(result)
+            fleet_code = result.result if result.status == ACKED else 0
+            self._ack(request.drone, request.requester, request.command, code, fleet_code, now)
+            name = _cmd_name(request.command)
+            if code != mavlink2.MAV_RESULT_ACCEPTED:
+                self._statustext(request.drone, f"{name} {_why(result)}", now)
+            self._note(
+                f"drone {request.drone} {name}: {result.describe()}",
+                "mavlink_ack",
+                quiet=code == mavlink2.MAV_RESULT_ACCEPTED,
+                drone=request.drone,
+                command=name,
+                requester=list(request.requester),
+                mav_result=_enum_name("MAV_RESULT", code),
+                status=result.status,
+                result=result.result_name,
+            )
+
+    def _ack(
+        self,
+        drone: int,
+        requester: tuple[int, int],
+        command: int,
+        result: int,
+        fleet_code: int,
+        now: float,
+    ) -> None:
+        ack = mav.command_ack(
+            command,
+            result,
+            result_param2=fleet_code,
+            target_system=requester[0],
+            target_component=requester[1],
+        )
+        self._send(drone, ack, now)
+
+    def _statustext(self, drone: int, text: str, now: float) -> None:
+        msg = mav.make_message(
+            "STATUSTEXT",
+            severity=mavlink2.MAV_SEVERITY_WARNING,
+            text=text.encode("ascii", "replace")[:_STATUSTEXT_LEN],
+        )
+        self._send(drone, msg, now)
+
+
+def _next(previous: float, period: float, now: float) -> float:
+    due = previous + period
+    return due if due > now else now + period  # late: no burst of missed sends
+
+
+def _cmd_name(command: int) -> str:
+    name = _enum_name("MAV_CMD", command)
+    return name.removeprefix("MAV_CMD_")
+
+
+def _ids(ids: list[int]) -> str:
+    return ("system " if len(ids) == 1 else "systems ") + ",".join(map(str, ids))
+
+
+def _why(result: DroneResult) -> str:
+    if result.status == ACKED:
+        detail = describe_detail(result.result or 0, result.detail)
+        return f"refused: {result_name(result.result)}" + (f" ({detail})" if detail else "")
+    if result.status == NO_ANSWER:
+        return "failed: no answer from the drone"
+    return f"failed: {result.status}"
+
+
+# -- command line ---------------------------------------------------------------------------
+
+
+def _endpoint(text: str) -> MavlinkEndpoint:
+    try:
+        return MavlinkEndpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive(text: str, what: str, limit: float = math.inf) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (0 < value <= limit) or not math.isfinite(value):
+        bound = "" if limit == math.inf else f" and at most {limit:g}"
+        raise argparse.ArgumentTypeError(f"{what}: expected a number above 0{bound}, got {text!r}")
+    return value
+
+
+def _baud(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive baud rate, got {text!r}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, link_options: bool = True) -> None:
+    """Add the gateway's options to ``parser`` (the ``corequad-gs gateway`` subparser).
+
+    With ``link_options`` (default) also the session's: ``--port``, ``--baud``,
+    ``--key``/``--insecure``, ``--state``, ``--log``, with the defaults of
+    ``corequad-gs send``; pass ``False`` when the parser already has them (a parent)."""
+    from groundstation.link import DEFAULT_BAUD, DEFAULT_PORT
+    from groundstation.log import DEFAULT_LOG_PATH
+
+    parser.add_argument(
+        "--mavlink",
+        metavar="URL",
+        action="append",
+        type=_endpoint,
+        help=f"udpout:HOST:PORT or udpin:HOST:PORT; repeat for several ground stations "
+        f"(default {DEFAULT_MAVLINK_URL}, QGroundControl's port)",
+    )
+    parser.add_argument(
+        "--tlog",
+        metavar="FILE",
+        default=DEFAULT_TLOG_PATH,
+        help=f"telemetry log of everything sent and received, appended "
+        f"(default {DEFAULT_TLOG_PATH})",
+    )
+    parser.add_argument(
+        "--rate",
+        metavar="HZ",
+        type=lambda t: _positive(t, "--rate", MAX_RATE_HZ),
+        default=DEFAULT_RATE_HZ,
+        help=f"per drone: ATTITUDE, positions, SYS_STATUS, GPS_RAW_INT rate "
+        f"(default {DEFAULT_RATE_HZ:g}; HEARTBEAT is 1 Hz)",
+    )
+    parser.add_argument(
+        "--timeout",
+        metavar="S",
+        type=lambda t: _positive(t, "--timeout"),
+        default=DEFAULT_TIMEOUT_S,
+        help=f"seconds to wait for a drone's ACK before COMMAND_ACK FAILED "
+        f"(default {DEFAULT_TIMEOUT_S:g})",
+    )
+    parser.add_argument(
+        "--duration",
+        metavar="S",
+        type=lambda t: _positive(t, "--duration"),
+        default=None,
+        help="stop after S seconds (default: run until Ctrl-C)",
+    )
+    if not link_options:
+        return
+    parser.add_argument(
+        "--port",
+        default=DEFAULT_PORT,
+        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
+        f"(default {DEFAULT_PORT})",
+    )
+    parser.add_argument(
+        "--baud", type=_baud, default=DEFAULT_BAUD, help=f"baud rate (default {DEFAULT_BAUD})"
+    )
+    keys = parser.add_mutually_exclusive_group()
+    keys.add_argument("--key", metavar="FILE", default=None, help="the fleet key file (keygen)")
+    keys.add_argument(
+        "--insecure",
+        action="store_true",
+        help="use the published all-zero key: bench tests only, anyone can command the fleet",
+    )
+    parser.add_argument(
+        "--state",
+        metavar="FILE",
+        default=None,
+        help="where the ground station's epoch is kept (default: the key file + .epoch)",
+    )
+    parser.add_argument(
+        "--log",
+        metavar="FILE",
+        default=DEFAULT_LOG_PATH,
+        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
+    )
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the gateway for parsed ``args`` (:func:`add_arguments`) until ``--duration``
+    passed or Ctrl-C (exit 0). Errors are one line on stderr: 2 for a bad command line
+    found late (no key), 1 for a failed job (port, endpoint or tlog cannot be opened)."""
+    from groundstation import cli  # here, not at import: cli imports this module
+
+    prog = f"{cli.PROG} gateway"
+    endpoints = list(args.mavlink or [MavlinkEndpoint(DEFAULT_MAVLINK_URL)])
+    try:
+        session = cli._Session(args, "gateway")
+    except cli.UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except cli.JobError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    code = 1
+    gateway: MavlinkGateway | None = None
+    try:
+        try:
+            tlog = TlogWriter(args.tlog)
+        except OSError as exc:
+            why = exc.strerror or exc
+            print(f"{prog}: error: cannot open tlog {args.tlog}: {why}", file=sys.stderr)
+            return code
+        gateway = MavlinkGateway(
+            session.gs,
+            endpoints,
+            tlog=tlog,
+            rate_hz=args.rate,
+            command_timeout=args.timeout,
+            report=lambda line: print(line, flush=True),
+        )
+        try:
+            gateway.open()
+        except OSError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return code
+        where = ", ".join(
+            ep.url + (f" (bound {ep.address[0]}:{ep.address[1]})" if ep.kind == "udpin" else "")
+            for ep in endpoints
+            if ep.address is not None
+        )
+        session.log.write("gateway_start", mavlink=[ep.url for ep in endpoints], tlog=tlog.path)
+        print(f"gateway: MAVLink on {where}; tlog {tlog.path}", flush=True)
+        with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is how a gateway stops
+            gateway.run(args.duration)
+        code = 0
+        return code
+    finally:
+        if gateway is not None:
+            session.log.write(
+                "gateway_end",
+                systems=sorted(gateway.systems),
+                sent=gateway.sent,
+                received=gateway.received,
+                unknown_target=gateway.unknown_target,
+                tlog_frames=gateway.tlog.frames if gateway.tlog else 0,
+            )
+            gateway.close()
+        session.close(code)
