@@ -62,7 +62,13 @@ TUMBLE_PITCH_RAD = math.radians(80.0)
 HEALTH_FROM_TICK = 3000  # health events are reported from 3 s on (after the start-up)
 OPERATOR_RETRY_S = 10.0
 OPERATOR_RETRY_EVERY_S = 0.25
-RETRYABLE = {Result.NOT_ARMED, Result.NO_GNSS_FIX, Result.BUSY, Result.SENSOR_UNHEALTHY}
+RETRYABLE = {
+    Result.NOT_ARMED,
+    Result.NO_GNSS_FIX,
+    Result.BUSY,
+    Result.SENSOR_UNHEALTHY,
+    Result.BATTERY_LOW,
+}  # (a battery not read yet reads as low)
 _ZERO3 = (0.0, 0.0, 0.0)
 SERIES = (
     "t", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw",
@@ -93,7 +99,7 @@ class SilConfig:
     realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.pacing)
     fc_pty: bool = False  # the virtual F411 behind a pseudo-terminal (its path announced)
     sitl_host: str = "127.0.0.1"  # --fc betaflight-sitl
-    sitl_ports: dict[str, int] = field(default_factory=dict)  # BetaflightSitl's port options
+    sitl_ports: dict[str, Any] = field(default_factory=dict)  # BetaflightSitl's options (ports)
     announce: Any = None  # called with a line for the operator (the pty's path), or None
 
     def to_header(self) -> dict[str, Any]:

@@ -3,6 +3,7 @@ speaks MSP on a TCP port through the virtual F411 and, on UDP, takes the state p
 (decoded with Betaflight's conventions) and answers each with a servo packet in
 Betaflight's motor order. The runner paces itself in real time for this mode."""
 
+import contextlib
 import socket
 import struct
 import threading
@@ -25,7 +26,8 @@ class _SocketUart:
             return b""
 
     def write(self, data):
-        self.conn.sendall(data)
+        with contextlib.suppress(OSError):  # the runner closed its end: the flight is over
+            self.conn.sendall(data)
 
     @property
     def baudrate(self):
@@ -92,7 +94,11 @@ def test_the_runner_flies_a_fake_betaflight_sitl_in_real_time():
     try:
         r = run(SilConfig(scenario="hover", sensors="chips", fc="betaflight-sitl", seed=1,
                           duration_s=6.0, sitl_ports={"fdm_port": fdm_port, "msp_port": msp_port,
-                                                       "servo_port": servo_port}))  # fmt: skip
+                                                       "servo_port": servo_port,
+                                                       # the fake SITL is a thread of this
+                                                       # process: a spinning wait would hold
+                                                       # the GIL it needs
+                                                       "spin_s": 0.0}))  # fmt: skip
     finally:
         sitl.stop.set()
         sitl.join(2)
@@ -118,6 +124,7 @@ class BenchFc(threading.Thread):
         self.tcp.listen(1)
         self.stop = threading.Event()
         self.fc = None
+        self.armed_seen = False
 
     def run(self):
         conn, _ = self.tcp.accept()
@@ -128,6 +135,7 @@ class BenchFc(threading.Thread):
             now = time.perf_counter() - t0
             while k * 1e-3 <= now:
                 self.fc.step(k * 1000, (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665), (8.0, 1.0, 0.0))
+                self.armed_seen |= self.fc.armed
                 k += 1
             time.sleep(0.0005)
         conn.close()
@@ -139,12 +147,13 @@ def test_an_external_fc_over_msp_is_identified_armed_and_drives_the_motors():
     port = bench.tcp.getsockname()[1]
     try:
         r = run(SilConfig(scenario="hover", sensors="chips", fc=f"msp:socket://127.0.0.1:{port}",
-                          seed=1, duration_s=3.0))  # fmt: skip
+                          seed=1, duration_s=6.0))  # fmt: skip
     finally:
         bench.stop.set()
         bench.join(2)
-    assert bench.fc is not None and bench.fc.armed
+    assert bench.armed_seen
     assert [name for _, name in r.mode_changes][:3] == ["DISARMED", "ARMED", "TAKEOFF"]
-    late = r.series["t"] > 2.0
-    assert r.series["m1"][late].max() > 0.05  # the motors the FC reports it drives
-    assert r.metrics["missed_ticks"] < 300  # paced in real time
+    # the plant's motors follow what the FC reports it drives (its IMU on the desk does not
+    # move with the plant: a bench run, not a flight)
+    assert r.series["m1"].max() > 0.05
+    assert r.metrics["ticks_paced"] > 1000 and r.metrics["realtime_factor"] <= 1.05
