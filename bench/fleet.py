@@ -106,13 +106,23 @@ def main() -> int:
         if rtf[n] < HEADROOM or n >= 32:
             break
         n *= 2
-    ok = [k for k, v in rtf.items() if v >= HEADROOM]
-    # between the last size that held and the first that did not, by the per-drone cost
-    per_drone = rtf[1]
-    largest = int(per_drone / HEADROOM) if ok else 0
+    held = [k for k, v in rtf.items() if v >= HEADROOM]
+    if not held:
+        print(f"not even one drone holds real time with a margin of {HEADROOM}")
+        return 0
+    # the per-drone cost at the largest size that held predicts the largest size; measure it
+    k = max(held)
+    largest = max(k, int(rtf[k] * k / HEADROOM))
+    while largest > k:
+        rtf[largest] = hover_rtf(largest)
+        print(f"fleet SIL, {largest:2d} drones hovering: {rtf[largest]:5.2f}x real time")
+        if rtf[largest] >= HEADROOM:
+            break
+        largest -= 1
     print(
-        f"largest fleet in real time on one core (factor >= {HEADROOM}): about {largest} "
-        f"drones (measured sizes that held: {ok}); one drone alone: {rtf[1]:.1f}x"
+        f"largest fleet in real time on one core (factor >= {HEADROOM}): {largest} drones; "
+        f"per drone at that size {rtf[largest] * largest:.1f}x, one drone alone "
+        f"{rtf[1]:.1f}x (ratio {rtf[largest] * largest / rtf[1]:.2f})"
     )
     return 0
 
