@@ -125,15 +125,15 @@ def _hover(faults, seconds=45, seed=1):
                          duration_s=seconds, faults=faults))  # fmt: skip
 
 
-def test_gnss_off_holds_altitude_then_lands_without_crashing():
-    r = _hover(["gps:off@15"])
+def test_gnss_off_at_30_s_holds_altitude_then_lands_without_crashing():
+    r = _hover(["gps:off@30"], seconds=60)
     m, modes = r.metrics, [name for _, name in r.mode_changes]
     assert not m["crashed"]
     assert modes[-3:] == ["FAILSAFE", "LANDED", "DISARMED"]
     t_fs = next(t for t, name in r.mode_changes if name == "FAILSAFE")
-    assert 15.0 < t_fs < 17.0  # cmd.gnss_timeout_ms after the last fix
+    assert 30.0 < t_fs < 32.0  # cmd.gnss_timeout_ms after the last fix
     s = r.series
-    before_land = (s["t"] > 15) & (s["t"] < t_fs)
+    before_land = (s["t"] > 30) & (s["t"] < t_fs)
     assert abs(s["z"][before_land] + 2.0).max() < 0.3  # the altitude held
     assert s["z"][-1] > -0.06  # on the ground
 
