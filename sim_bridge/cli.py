@@ -657,8 +657,10 @@ def _sil_fleet(args: argparse.Namespace) -> int:
             raise JobError(f"fleet key {args.key}: {exc}") from None
     if not 0.0 <= args.air_loss <= 1.0:
         raise JobError(f"--air-loss {args.air_loss}: a probability in [0, 1]")
+    # the scenario gives the shared world its obstacles (demo, wall: the wall at X = 10 m)
     config = FleetConfig(drones=args.fleet, seed=args.seed, serial=args.serial, key=key,
-                         loss=args.air_loss, overrides=dict(args.set))  # fmt: skip
+                         loss=args.air_loss, overrides=dict(args.set),
+                         world=args.scenario)  # fmt: skip
     try:
         sim = FleetSil(config, announce=lambda line: print(line, flush=True))
     except (OSError, ValueError) as exc:
