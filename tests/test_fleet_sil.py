@@ -111,3 +111,35 @@ def test_take_off_all_land_one_silence_and_abort_with_packet_loss(fleet):
 
     events = {line["event"] for line in read_log(log_path)}
     assert {"command", "ack"} <= events or {"command_sent", "ack"} <= events
+
+
+def test_the_fleet_command_lines_meet_over_the_relays_tcp_serial(tmp_path):
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.cli", "sil", "hover", "--fleet", "2", "--insecure",
+         "--serial", f"tcp-listen://127.0.0.1:{port}", "--duration", "10"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        first = sim.stdout.readline()
+        assert first.strip() == f"ground relay serial: socket://127.0.0.1:{port}"
+        status = subprocess.run(
+            [sys.executable, "-m", "groundstation.cli", "status", "--port",
+             f"socket://127.0.0.1:{port}", "--insecure", "--wait", "2", "--json"],
+            capture_output=True, text=True, timeout=60, cwd=tmp_path,
+        )  # fmt: skip
+        assert status.returncode == 0, status.stderr
+        table = json.loads(status.stdout)
+        assert [d["id"] for d in table] == [1, 2]
+        assert all(d["mode"] == "DISARMED" and d["battery_v"] > 7 for d in table)
+    finally:
+        sim.kill()
+        sim.communicate()
+    assert (tmp_path / "corequad-fleet.jsonl").exists()  # the status run's fleet log
