@@ -53,9 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
         "sil",
         help="run the software-in-the-loop simulation of a scenario",
         description=(
-            "Fly a scenario in software-in-the-loop: the plant with its soft-impact physics "
-            "and the firmware's flight logic in lockstep at 1 kHz. Prints the scenario's "
-            "metrics and writes a plot (and, with --out, the time series and metrics). "
+            "Fly a scenario in software-in-the-loop: the plant with its soft-impact physics, "
+            "the virtual sensor chips read by the firmware's drivers and the virtual F411 "
+            "flown by the firmware over MSP, in lockstep at 1 kHz (see docs/sil.md). Prints "
+            "the scenario's metrics and writes a plot (and, with --out, the time series and "
+            "metrics). "
             "Scenarios: demo (default: take-off, a short square, a wall impact at 2 m/s, "
             "recovery, landing), hover, square (the thesis's 10 m square), wall (--speed), "
             "freefall."
