@@ -570,8 +570,7 @@ def _link_fileno(link: Any) -> int | None:
         with contextlib.suppress(Exception):
             fd = fileno()
             return fd if isinstance(fd, int) and fd >= 0 else None
-    fd = getattr(link, "_fd", None)  # RelayLink keeps its port's descriptor here
-    return fd if isinstance(fd, int) and fd >= 0 else None
+    return None
 
 
 # -- the gateway ----------------------------------------------------------------------------

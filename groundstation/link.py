@@ -208,6 +208,11 @@ class RelayLink:
             return
         del self._out[:n]
 
+    def fileno(self) -> int | None:
+        """The open port's file descriptor, to wait on with ``select``; None while there is no
+        port or it has none (``loop://``)."""
+        return self._fd
+
     def send(self, *frames: Any) -> bool:
         """Queue frames (``protocol.serial_link`` frames) and write what the OS takes, in one
         write. False if the link is down or the buffer is full (those frames are dropped)."""
