@@ -56,7 +56,7 @@ from firmware_ref.params import Params
 from protocol import msp
 from protocol.fleet import HEALTH_BITS
 
-__all__ = ["FcAttitude", "LinkBudget", "MspFcLink"]
+__all__ = ["FcAttitude", "LinkBudget", "MspFcLink", "Sticks"]
 
 FC_LINK_LOST = HEALTH_BITS["FC_LINK_LOST"]
 FC_ARMING_BLOCKED = HEALTH_BITS["FC_ARMING_BLOCKED"]
@@ -111,6 +111,37 @@ _STICK_MID = 1500
 _STICK_HALF = 500
 _STICK_MIN = 1000
 _STICK_MAX = 2000
+
+
+class Sticks:
+    """The stick encoding of the module docstring, shared by the MSP and MAVLink links:
+    :meth:`encode` gives (roll, pitch, yaw, throttle) in µs."""
+
+    __slots__ = ("_idle", "_limit", "_mincheck", "_yaw_max", "_yaw_p")
+
+    def __init__(self, params: Params) -> None:
+        self._limit = fx.from_float(params["fc.angle_limit"])
+        self._yaw_max = fx.from_float(params["fc.yaw_rate_max"])
+        self._yaw_p = fx.from_float(params["fc.yaw_p"])
+        self._idle = fx.from_float(params["fc.motor_idle"])
+        self._mincheck = params["fc.mincheck_us"]
+
+    def encode(self, cmd, flying: bool, yaw: int) -> tuple[int, int, int, int]:
+        """The sticks for ``cmd`` (an ``FcCommand``) with the heading ``yaw`` (Q16 rad);
+        centred with the throttle low unless ``flying``."""
+        if not flying:
+            return _STICK_MID, _STICK_MID, _STICK_MID, _STICK_MIN
+        roll = _stick(_STICK_MID + fx.muldiv(cmd.roll, _STICK_HALF, self._limit))
+        pitch = _stick(_STICK_MID - fx.muldiv(cmd.pitch, _STICK_HALF, self._limit))
+        rate = fx.mul(self._yaw_p, fx.wrap_pi(cmd.yaw - yaw))
+        yaw_us = _stick(_STICK_MID + fx.muldiv(rate, _STICK_HALF, self._yaw_max))
+        thr = cmd.throttle - self._idle
+        if thr > 0:
+            span = _STICK_MAX - self._mincheck
+            throttle = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
+        else:
+            throttle = self._mincheck
+        return roll, pitch, yaw_us, throttle
 
 
 @dataclass(frozen=True)
@@ -180,11 +211,7 @@ class MspFcLink:
         self.attitude = FcAttitude(p, 1_000_000 // p["sched.attitude_hz"])
         self._parser = msp.MspParser(msp.DIR_REPLY + msp.DIR_ERROR)
         self._channels = p["fc.rc_channels"]
-        self._limit = fx.from_float(p["fc.angle_limit"])
-        self._yaw_max = fx.from_float(p["fc.yaw_rate_max"])
-        self._yaw_p = fx.from_float(p["fc.yaw_p"])
-        self._idle = fx.from_float(p["fc.motor_idle"])
-        self._mincheck = p["fc.mincheck_us"]
+        self.sticks = Sticks(p)
         self._g = fx.from_float(p["vehicle.gravity"])
         self._acc_lsb = p["fc.acc_lsb_per_g"]
         self._timeout_us = p["fc.reply_timeout_ms"] * 1000
@@ -391,23 +418,9 @@ class MspFcLink:
 
     def rc_payload(self, cmd) -> bytes:
         """MSP_SET_RAW_RC for ``cmd`` in the FC's raw channel order."""
-        ch = [_STICK_MID] * self._channels
-        ch[3] = _STICK_MIN
+        ch = [_STICK_MIN] * self._channels
         flying = cmd.armed and self.armed and cmd.throttle > 0
-        if flying:
-            ch[0] = _stick(_STICK_MID + fx.muldiv(cmd.roll, _STICK_HALF, self._limit))
-            ch[1] = _stick(_STICK_MID - fx.muldiv(cmd.pitch, _STICK_HALF, self._limit))
-            err = fx.wrap_pi(cmd.yaw - self.attitude.yaw)
-            rate = fx.mul(self._yaw_p, err)
-            ch[2] = _stick(_STICK_MID + fx.muldiv(rate, _STICK_HALF, self._yaw_max))
-            thr = cmd.throttle - self._idle
-            if thr > 0:
-                span = _STICK_MAX - self._mincheck
-                ch[3] = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
-            else:
-                ch[3] = self._mincheck
-        for i in range(4, self._channels):
-            ch[i] = _STICK_MIN
+        ch[0], ch[1], ch[2], ch[3] = self.sticks.encode(cmd, flying, self.attitude.yaw)
         if self._aux_angle is not None and 4 + self._aux_angle[0] < self._channels:
             ch[4 + self._aux_angle[0]] = self._aux_angle[1]
         if self._aux_arm is not None and 4 + self._aux_arm[0] < self._channels:

@@ -87,7 +87,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_ref import fixed as fx
-from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, FcAttitude
+from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, FcAttitude, Sticks
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
 from protocol import mavlink as mav
@@ -119,10 +119,7 @@ override's 3 ms on the wire plus an FC serial task, with margin)."""
 
 _RC_FRAME = "RC_CHANNELS_OVERRIDE"
 _FRAME_OVERHEAD = 12  # MAVLink 2 header 10 + CRC 2 (unsigned)
-_STICK_MID = 1500
-_STICK_HALF = 500
 _STICK_MIN = 1000
-_STICK_MAX = 2000
 _AUX_ON = 1900
 _AUX_OFF = 1000
 _AUX_ARM = 4  # internal (and raw, AETR) index of AUX1
@@ -165,11 +162,7 @@ class MavlinkFcLink:
         self.attitude = FcAttitude(p, 1_000_000 // p["sched.attitude_hz"])
         self.codec = mav.MavlinkCodec(GCS_SYSTEM_ID, COMPONENT_ID)
         self._channels = p["fc.rc_channels"]
-        self._limit = fx.from_float(p["fc.angle_limit"])
-        self._yaw_max = fx.from_float(p["fc.yaw_rate_max"])
-        self._yaw_p = fx.from_float(p["fc.yaw_p"])
-        self._idle = fx.from_float(p["fc.motor_idle"])
-        self._mincheck = p["fc.mincheck_us"]
+        self.sticks = Sticks(p)
         self._g = fx.from_float(p["vehicle.gravity"])
         self._lost_us = p["fc.lost_ms"] * 1000
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
@@ -322,18 +315,9 @@ class MavlinkFcLink:
         """The ``fc.rc_channels`` pulses (µs, AETR order) for ``cmd``. With ``now_us`` (the
         time it is sent) the arm switch's state advances; without, it is only read."""
         ch = [_STICK_MIN] * self._channels
-        ch[0] = ch[1] = ch[3] = _STICK_MID
-        if cmd.armed and self.armed and cmd.throttle > 0:
-            ch[0] = _stick(_STICK_MID + fx.muldiv(cmd.roll, _STICK_HALF, self._limit))
-            ch[1] = _stick(_STICK_MID - fx.muldiv(cmd.pitch, _STICK_HALF, self._limit))
-            rate = fx.mul(self._yaw_p, fx.wrap_pi(cmd.yaw - self.attitude.yaw))
-            ch[3] = _stick(_STICK_MID + fx.muldiv(rate, _STICK_HALF, self._yaw_max))
-            thr = cmd.throttle - self._idle
-            if thr > 0:
-                span = _STICK_MAX - self._mincheck
-                ch[2] = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
-            else:
-                ch[2] = self._mincheck
+        flying = cmd.armed and self.armed and cmd.throttle > 0
+        roll, pitch, yaw, throttle = self.sticks.encode(cmd, flying, self.attitude.yaw)
+        ch[0], ch[1], ch[2], ch[3] = roll, pitch, throttle, yaw  # AETR
         ch[_AUX_ARM] = _AUX_ON if self._arm_switch(cmd, now_us) else _AUX_OFF
         if self._channels > _AUX_ANGLE:
             ch[_AUX_ANGLE] = _AUX_ON
@@ -372,7 +356,3 @@ class MavlinkFcLink:
         ):
             bits |= FC_ARMING_BLOCKED
         return bits
-
-
-def _stick(us: int) -> int:
-    return _STICK_MIN if us < _STICK_MIN else _STICK_MAX if us > _STICK_MAX else us
