@@ -219,7 +219,6 @@ class MspFcLink:
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
         self._cycle = POLL_CYCLE_MOTORS if p["fc.poll_motors"] else POLL_CYCLE
         self._polls_per_tick = self._poll_rate(p) / self.link_hz
-        self.budget_limits = (p["fc.request_share"], p["fc.line_share"])
         self._msp_rate = p["fc.msp_rate_hz"]
         self._baud = p["fc.baud"]
         b = self.budget()
@@ -409,12 +408,6 @@ class MspFcLink:
                 self._arm_pending_since = now_us
         else:
             self._arm_pending_since = None
-
-    def arm_switch_blocked(self) -> bool:
-        """Whether the FC reports a reason not to arm other than the switch latch itself."""
-        count = self.arming_flag_count
-        latch = 1 << (count - 1) if count else 0
-        return bool(self.arming_flags & ~latch)
 
     def rc_payload(self, cmd) -> bytes:
         """MSP_SET_RAW_RC for ``cmd`` in the FC's raw channel order."""

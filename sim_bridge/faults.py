@@ -37,6 +37,7 @@ give the same run. A bad spec raises ``ValueError`` naming it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
 import re
 from collections.abc import Iterable, Sequence
@@ -153,7 +154,7 @@ class FaultyTruth:
         if self.sensor == "gps":
             return dataclasses.replace(s, pos=(s.pos[0] + amount, s.pos[1], s.pos[2]))
         roll, pitch, yaw = s.attitude  # mag: the heading the field appears at
-        return dataclasses.replace(s, attitude=(roll, pitch, yaw + amount * 0.017453292519943295))
+        return dataclasses.replace(s, attitude=(roll, pitch, yaw + math.radians(amount)))
 
 
 class FaultyI2cBus:

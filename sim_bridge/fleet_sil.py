@@ -18,7 +18,6 @@ ground station must then be told too (``--insecure``).
 from __future__ import annotations
 
 import gc
-import math
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -32,14 +31,13 @@ from protocol.fleet import FleetKey
 from sim_bridge.air import Air
 from sim_bridge.clock import SimClock
 from sim_bridge.contact import ContactModel, Plane
-from sim_bridge.devices.uart import UartLink
-from sim_bridge.flight_controller import F411Config, VirtualF411
 from sim_bridge.links import open_link
 from sim_bridge.pacing import Pacer
 from sim_bridge.plant import Plant, PlantParams
 from sim_bridge.scenarios import build_scenario
 from sim_bridge.sensing import PlantTruth
 from sim_bridge.sensors import SensorRig
+from sim_bridge.sil import TUMBLE_PITCH_RAD, VirtualFc
 from sim_bridge.world import World
 
 __all__ = ["DroneSim", "FleetConfig", "FleetSil", "MemoryNvs", "drone_mac"]
@@ -104,14 +102,13 @@ class DroneSim:
         self.plant = Plant(plant_params, contact=contact, state=state)
         seed = config.seed * 1000 + drone_id
         self.rig = SensorRig(PlantTruth(self.plant, world), clock, seed=seed)
-        baud = p["fc.baud"]
-        self.line = UartLink(clock, host_baud=baud, device_baud=baud)
-        self.fc = VirtualF411(self.line.device, p, F411Config(boot_grace_s=0.0), seed=seed)
+        self.fc_line = VirtualFc(p, clock, seed)  # the F411 of sil --fc virtual
+        self.fc = self.fc_line.fc
         plant = self.plant
         self.radio = air.radio(drone_mac(drone_id), position_fn=plant.position)
         nvs = MemoryNvs({KEY_NVS_KEY: config.key.key} if config.key is not None else {})
         self.nvs = nvs
-        self.firmware = Firmware(p, hal=self.rig.hal(), fc=self.line.host, radio=self.radio,
+        self.firmware = Firmware(p, hal=self.rig.hal(), fc=self.fc_line.uart, radio=self.radio,
                                  nvs=nvs)  # fmt: skip
         self.crashed = False
 
@@ -121,14 +118,13 @@ class DroneSim:
         plant = self.plant
         _, _, _, rates, f_body, _ = plant.sensor_truth()
         self.rig.step(now_us)
-        self.firmware.tick(now_us)
-        b = plant.battery
-        pwm = self.fc.step(now_us, rates, f_body, (b.voltage, b.current_a, b.mah_drawn))
+        cmd = self.firmware.tick(now_us)
+        pwm = self.fc_line.pwm(now_us, cmd, self.firmware, rates, f_body, plant)
         try:
             plant.step(pwm, TICK_US * 1e-6)
         except (ArithmeticError, ValueError):
             self.crashed = True
-        if abs(plant.x[2]) > math.radians(80):
+        if abs(plant.x[2]) > TUMBLE_PITCH_RAD:
             self.crashed = True  # tumbled (the Euler-angle plant is singular at ±90°)
 
     def snapshot(self) -> dict[str, Any]:

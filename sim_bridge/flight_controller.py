@@ -154,6 +154,7 @@ from protocol.mavlink import scaled_imu as mav_scaled_imu
 from protocol.mavlink import sys_status as mav_sys_status
 from protocol.msp import MspFrame, MspParser, encode_error, encode_payload, encode_response
 from protocol.stream import UNKNOWN_START
+from sim_bridge.betaflight import thesis_to_betaflight
 from sim_bridge.sensing import GaussianStream, NoisySensors
 
 __all__ = [
@@ -1428,8 +1429,7 @@ class VirtualF411:
     def motor_values(self) -> list[int]:
         """MSP_MOTOR: Betaflight order M1..M4 = thesis m3, m2, m4, m1, as 1000 + 1000·u;
         motors 5–8 absent (0)."""
-        m = self.motors
-        bf = (m[2], m[1], m[3], m[0])
+        bf = thesis_to_betaflight(self.motors)
         return [PWM_RANGE_MIN + round(1000 * u) for u in bf] + [0] * (MAX_SUPPORTED_MOTORS - 4)
 
     @property

@@ -218,8 +218,5 @@ class PlantTruth:
         plant = self.plant
         if plant.steps != self._key or self._sample is None:
             self._key = plant.steps
-            pos, vel, att, rates, _, _ = plant.sensor_truth()
-            self._sample = TruthSample(
-                round(plant.t * 1e6), pos, vel, plant.acceleration(), att, rates, self.world
-            )
+            self._sample = plant.truth(self.world)
         return self._sample

@@ -40,6 +40,7 @@ from firmware_ref.drivers.suite import SensorHal
 from firmware_ref.firmware import FcCommand, Firmware
 from firmware_ref.params import PARAMS, Params
 from protocol.fleet import HEALTH_BITS
+from sim_bridge.betaflight import betaflight_to_thesis
 from sim_bridge.clock import SimClock
 from sim_bridge.contact import CONTACT_SETS, ContactModel, Plane
 from sim_bridge.devices.uart import UartLink
@@ -53,7 +54,7 @@ from sim_bridge.sensing import PlantTruth, make_sensors
 from sim_bridge.sensors import SensorRig
 from sim_bridge.world import World
 
-__all__ = ["SERIES", "ContactEvent", "SilConfig", "SilResult", "run"]
+__all__ = ["SERIES", "ContactEvent", "SilConfig", "SilResult", "VirtualFc", "run"]
 
 TICK_US = 1000
 RECORD_EVERY = 10  # ticks: the time series is 100 Hz
@@ -205,7 +206,7 @@ class _InlineFc:
         return {}
 
 
-class _VirtualFc:
+class VirtualFc:
     """``--fc virtual``: the virtual F411 behind a simulated UART at ``fc.baud``, speaking MSP
     (or, ``virtual-mavlink``, MAVLink) to the firmware's FC link, measuring the IMU itself."""
 
@@ -232,7 +233,7 @@ class _VirtualFc:
         return {}
 
 
-class _PtyFc(_VirtualFc):
+class _PtyFc(VirtualFc):
     """``--fc virtual --fc-pty``: the virtual F411 behind a real pseudo-terminal; the
     firmware's FC link opens the terminal by its path through pyserial, as it would open
     ``/dev/ttyUSB0``. A pty carries bytes as fast as they come (no baud timing)."""
@@ -315,14 +316,13 @@ class _ExternalFc:
         if protocol == "msp":
             params.update({"fc.poll_motors": True})
         self.uart = open_link(url, baud=params["fc.baud"])
-        self.fw = None
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
         us = fw.fc_link.motor_us
         if len(us) < 4:
             return (0.0, 0.0, 0.0, 0.0)
-        if self.protocol == "msp":  # Betaflight M1 RR, M2 FR, M3 RL, M4 FL → thesis FL FR RR RL
-            us = (us[3], us[1], us[0], us[2])
+        if self.protocol == "msp":
+            us = betaflight_to_thesis(us[:4])
         return tuple(min(max((u - 1000) / 1000.0, 0.0), 1.0) for u in us[:4])
 
     def metrics(self) -> dict[str, Any]:
@@ -343,9 +343,9 @@ def make_flight_controller(config: SilConfig, params: Params, clock: SimClock, w
     if config.fc == "virtual":
         if config.fc_pty:
             return _PtyFc(params, clock, config.seed, config.announce)
-        return _VirtualFc(params, clock, config.seed)
+        return VirtualFc(params, clock, config.seed)
     if config.fc == "virtual-mavlink":
-        return _VirtualFc(params, clock, config.seed, protocol="mavlink")
+        return VirtualFc(params, clock, config.seed, protocol="mavlink")
     if config.fc == "betaflight-sitl":
         return _SitlFc(params, config.sitl_host, world, config.sitl_ports)
     if config.fc.startswith(("msp:", "mavlink:")):
@@ -478,6 +478,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     health_seen = 0
     health_events: list[tuple[float, str]] = []
     state = fw.state
+    faulty = bool(faults)
     pacer = Pacer(TICK_US) if config.realtime or fc.realtime else None
     gc_was_enabled = gc.isenabled()
     if pacer is not None:
@@ -504,7 +505,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
                 bisect.insort(commands, (t + OPERATOR_RETRY_EVERY_S, name, args, limit),
                               key=lambda c: c[0])  # fmt: skip
         pos, vel, att, rates, f_body, _ = plant.sensor_truth()
-        if faults:
+        if faulty:
             rates, f_body = faults.imu(now, rates, f_body)
         if rig is not None:
             rig.step(now)
@@ -516,7 +517,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         cmd = fw.tick(now)
         outputs.add(cmd)
         pwm = fc.pwm(now, cmd, fw, rates, f_body, plant)
-        if faults:
+        if faulty:
             pwm = faults.motors(now, pwm)
         if state.health != health_seen:
             new = state.health & ~health_seen
