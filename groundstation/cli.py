@@ -152,6 +152,40 @@ def _metres(text: str) -> float:
 # -- the parser -------------------------------------------------------------------------
 
 
+def add_session_options(parser: argparse.ArgumentParser) -> None:
+    """The options of a session with the ground ESP32, with their defaults, for a subcommand
+    that has no parent parser (console, gateway): ``--port``, ``--baud``, ``--key FILE |
+    --insecure``, ``--state``, ``--log``."""
+    parser.add_argument(
+        "--port",
+        default=DEFAULT_PORT,
+        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
+        f"(default {DEFAULT_PORT})",
+    )
+    parser.add_argument(
+        "--baud", type=_baud, default=DEFAULT_BAUD, help=f"baud rate (default {DEFAULT_BAUD})"
+    )
+    keys = parser.add_mutually_exclusive_group()
+    keys.add_argument("--key", metavar="FILE", help="the fleet key file (keygen)")
+    keys.add_argument(
+        "--insecure",
+        action="store_true",
+        help="use the published all-zero key: bench tests only, anyone can command the fleet",
+    )
+    parser.add_argument(
+        "--state",
+        metavar="FILE",
+        help="where the ground station's epoch is kept (default: the key file + .epoch; "
+        f"with --insecure {INSECURE_STATE_FILE})",
+    )
+    parser.add_argument(
+        "--log",
+        metavar="FILE",
+        default=DEFAULT_LOG_PATH,
+        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
+    )
+
+
 def _link_options(*, with_send: bool, with_status: bool) -> argparse.ArgumentParser:
     """Options shared by send, its commands and status. Defaults are SUPPRESS so that an
     option given before a send command survives the command's parser; _DEFAULTS fills in."""

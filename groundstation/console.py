@@ -50,14 +50,12 @@ from groundstation.fleet import (
     FleetEvent,
 )
 from groundstation.link import (
-    DEFAULT_BAUD,
-    DEFAULT_PORT,
     GroundStation,
     LinkError,
     LinkEvent,
     RelayLink,
 )
-from groundstation.log import DEFAULT_LOG_PATH, FleetLog
+from groundstation.log import FleetLog
 from protocol import fleet as fp
 
 __all__ = [
@@ -829,48 +827,13 @@ def _seconds_or_zero(text: str) -> float:
     return value
 
 
-def _baud(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive baud rate, got {text!r}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the console's options to ``parser`` (a ``corequad-gs console`` subparser):
     ``--port``, ``--baud``, ``--key FILE | --insecure``, ``--state``, ``--log``,
     ``--timeout``, ``--stale``, ``--telemetry-log``."""
-    parser.add_argument(
-        "--port",
-        default=DEFAULT_PORT,
-        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
-        f"(default {DEFAULT_PORT})",
-    )
-    parser.add_argument(
-        "--baud", type=_baud, default=DEFAULT_BAUD, help=f"baud rate (default {DEFAULT_BAUD})"
-    )
-    keys = parser.add_mutually_exclusive_group()
-    keys.add_argument("--key", metavar="FILE", help="the fleet key file (keygen)")
-    keys.add_argument(
-        "--insecure",
-        action="store_true",
-        help="use the published all-zero key: bench tests only, anyone can command the fleet",
-    )
-    parser.add_argument(
-        "--state",
-        metavar="FILE",
-        help="where the ground station's epoch is kept (default: the key file + .epoch; "
-        "with --insecure corequad-gs-insecure.epoch)",
-    )
-    parser.add_argument(
-        "--log",
-        metavar="FILE",
-        default=DEFAULT_LOG_PATH,
-        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
-    )
+    from groundstation.cli import add_session_options  # here: cli imports this module
+
+    add_session_options(parser)
     parser.add_argument(
         "--timeout",
         metavar="S",

@@ -941,24 +941,12 @@ def _positive(text: str, what: str, limit: float = math.inf) -> float:
     return value
 
 
-def _baud(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive baud rate, got {text!r}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser, *, link_options: bool = True) -> None:
     """Add the gateway's options to ``parser`` (the ``corequad-gs gateway`` subparser).
 
     With ``link_options`` (default) also the session's: ``--port``, ``--baud``,
     ``--key``/``--insecure``, ``--state``, ``--log``, with the defaults of
     ``corequad-gs send``; pass ``False`` when the parser already has them (a parent)."""
-    from groundstation.link import DEFAULT_BAUD, DEFAULT_PORT
-    from groundstation.log import DEFAULT_LOG_PATH
 
     parser.add_argument(
         "--mavlink",
@@ -1000,34 +988,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, link_options: bool = True)
     )
     if not link_options:
         return
-    parser.add_argument(
-        "--port",
-        default=DEFAULT_PORT,
-        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
-        f"(default {DEFAULT_PORT})",
-    )
-    parser.add_argument(
-        "--baud", type=_baud, default=DEFAULT_BAUD, help=f"baud rate (default {DEFAULT_BAUD})"
-    )
-    keys = parser.add_mutually_exclusive_group()
-    keys.add_argument("--key", metavar="FILE", default=None, help="the fleet key file (keygen)")
-    keys.add_argument(
-        "--insecure",
-        action="store_true",
-        help="use the published all-zero key: bench tests only, anyone can command the fleet",
-    )
-    parser.add_argument(
-        "--state",
-        metavar="FILE",
-        default=None,
-        help="where the ground station's epoch is kept (default: the key file + .epoch)",
-    )
-    parser.add_argument(
-        "--log",
-        metavar="FILE",
-        default=DEFAULT_LOG_PATH,
-        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
-    )
+    from groundstation.cli import add_session_options  # here: cli imports this module
+
+    add_session_options(parser)
 
 
 def run_from_args(args: argparse.Namespace) -> int:
