@@ -7,7 +7,7 @@ Every figure is compared with its peer in the same run:
   cost is a list step per call), against the same driver **with its virtual chip** (the
   chip's answers computed from the truth, the receiver's solutions at 10 Hz);
 - **recording** (drivers + chips + the cqlog recorder writing a file) against drivers + chips;
-- the **rerun** (``sim_bridge.replay.rerun``: the drivers on the replay HAL, every write
+- the **rerun** (``sim_bridge.logs.rerun.rerun``: the drivers on the replay HAL, every write
   checked) and the **passive decode** (``LogDecoder``) of that log, in simulated seconds per
   wall second, against the live drivers + chips.
 
@@ -41,10 +41,11 @@ from firmware_ref.drivers.neo_m8 import NeoM8  # noqa: E402
 from firmware_ref.drivers.suite import SensorDrivers, SensorHal  # noqa: E402
 from firmware_ref.hal import I2cError  # noqa: E402
 from firmware_ref.params import Params  # noqa: E402
-from sim_bridge.clock import SimClock  # noqa: E402
-from sim_bridge.record import record, scenario_truth  # noqa: E402
-from sim_bridge.replay import LogDecoder, rerun  # noqa: E402
-from sim_bridge.sensors import SensorRig  # noqa: E402
+from sim_bridge.devices.rig import SensorRig  # noqa: E402
+from sim_bridge.logs.decode import LogDecoder  # noqa: E402
+from sim_bridge.logs.rerun import rerun  # noqa: E402
+from sim_bridge.runs.record import record, scenario_truth  # noqa: E402
+from sim_bridge.world.clock import SimClock  # noqa: E402
 
 PARAMS = {"baro.pressure_per_temp": 1}  # 50 pressures/s at the default 10 ms interval
 SEED = 1

@@ -4,8 +4,8 @@ Both versions run the pipeline of ``firmware_ref.firmware.Firmware.tick`` (attit
 500 Hz, altitude/position estimation and control at 100 Hz, FC output at 50 Hz, commander
 at 10 Hz) over the same 10 simulated seconds of sensor input: a take-off to 2 m, then a
 GOTO, with the noise of thesis table 4.1. The float64 version is built from the float64
-twins the tests check the fixed-point code against (``tests/test_estimation.py``,
-``tests/test_control.py``); both use the same commander (mode logic, not arithmetic).
+twins the tests check the fixed-point code against (``tests/firmware/test_estimation.py``,
+``tests/firmware/test_control.py``); both use the same commander (mode logic, not arithmetic).
 Every tick is timed alone (``perf_counter_ns``); the figures are the mean and the 99th
 percentile, and the ratio fixed/float.
 

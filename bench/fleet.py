@@ -27,7 +27,7 @@ import numpy as np
 from groundstation.fleet import Fleet
 from groundstation.link import GroundStation, RelayLink
 from protocol import fleet as fp
-from sim_bridge.fleet_sil import FleetConfig, FleetSil
+from sim_bridge.runs.fleet import FleetConfig, FleetSil
 
 KEY = fp.generate_key(bytes(range(32)))
 HEADROOM = 1.25

@@ -13,8 +13,8 @@ import argparse
 import gc
 import sys
 
-from sim_bridge.pacing import Pacer
-from sim_bridge.sil import SilConfig, run
+from sim_bridge.runs.pacing import Pacer
+from sim_bridge.runs.sil import SilConfig, run
 
 
 def empty_loop(seconds: float) -> dict:

@@ -20,7 +20,7 @@ import argparse
 import gc
 import sys
 
-from sim_bridge.sil import SilConfig, run
+from sim_bridge.runs.sil import SilConfig, run
 
 
 def rtf(scenario: str, sensors: str, fc: str) -> float:

@@ -22,7 +22,7 @@ import math
 import sys
 import time
 
-from sim_bridge.sil import SilConfig, run
+from sim_bridge.runs.sil import SilConfig, run
 
 
 def ours(duration_s: float) -> float:

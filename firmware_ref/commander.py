@@ -138,7 +138,7 @@ start from the lower of the setpoint and the estimate (a drone that sagged below
 setpoint does not climb first), and move z only. ``vel_n/e/d`` is the
 setpoint's own velocity (a feed-forward the controllers may use). With the thesis X/Y gains
 a setpoint moving at 1 m/s asks for a tilt of about 1° (a 10 m step would ask 9°, beyond
-the ±5° of §4.2.8): ``tests/test_commander.py`` checks it.
+the ±5° of §4.2.8): ``tests/firmware/test_commander.py`` checks it.
 
 Fixed-point bounds: segment components are clamped to ±2^30 (16384 m) before squaring, so
 dn² + de² + dd² < 3·2^60 fits int64; the geofence keeps commanded targets within ±1000 m and

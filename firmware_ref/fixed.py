@@ -31,7 +31,7 @@ Rules (identical in C)
   and display only: the hot path never touches a float.
 
 Trigonometry (inputs and outputs Q16 radians unless stated), maximum errors against the exact
-function at the exact value of the Q16 input, checked by ``tests/test_fixed.py``:
+function at the exact value of the Q16 input, checked by ``tests/firmware/test_fixed.py``:
 
 | function | domain                          | max abs error |
 |----------|---------------------------------|---------------|
@@ -94,7 +94,7 @@ _ONE_Q28 = 1 << 28
 _PI_Q30 = 3373259426  # round(π · 2^30)
 _HALF_PI_Q30 = 1686629713  # round(π/2 · 2^30)
 
-# Trigonometry by tables (the same tables are literals in fixed.c; tests/test_fixed.py
+# Trigonometry by tables (the same tables are literals in fixed.c; tests/firmware/test_fixed.py
 # checks they agree). An angle becomes a binary angle first, Q32 turns (2^32 = one turn),
 # so the range reduction is a free modulo 2^32; then the nearest of 1024 table points
 # x_i and the remainder δ give sin(x_i + δ) ≈ sin x_i + δ·cos x_i and

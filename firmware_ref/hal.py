@@ -1,7 +1,7 @@
 """The hardware abstraction layer: the only ways the firmware touches the world.
 
 Three families implement these interfaces: the simulation (``sim_bridge.devices``: virtual
-chips answer from plant truth), replay (``sim_bridge.recorder``: a recorded log plays the
+chips answer from plant truth), replay (``sim_bridge.logs.cqlog``: a recorded log plays the
 same bytes back) and real hardware (a Linux I2C adapter, a pyserial port). The firmware
 cannot tell which one it runs on.
 

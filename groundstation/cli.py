@@ -19,49 +19,30 @@ import json
 import math
 import os
 import sys
-import time
 from collections.abc import Sequence
-from importlib import metadata
 from typing import Any
 
 from firmware_ref.params import PARAMS
-from groundstation.fleet import (
-    ACKED,
-    BROADCAST_TO_ALL,
-    DEFAULT_TIMEOUT_S,
-    CommandHandle,
-    Fleet,
-    FleetEvent,
-    choose_epoch,
-    reserve_epoch,
+from groundstation.fleet import ACKED, BROADCAST_TO_ALL, DEFAULT_TIMEOUT_S, CommandHandle
+from groundstation.session import (
+    PROG,
+    Session,
+    SessionError,
+    SessionOptions,
+    add_session_options,
+    package_version,
 )
-from groundstation.link import (
-    DEFAULT_BAUD,
-    DEFAULT_PORT,
-    GroundStation,
-    LinkError,
-    LinkEvent,
-    RelayLink,
-)
-from groundstation.log import DEFAULT_LOG_PATH, FleetLog
 from protocol import fleet
 
-PROG = "corequad-gs"
 DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default  # the drone's own default (§4.2.6)
 DEFAULT_LISTEN_S = 1.2  # "--drone all": hear every drone (10 Hz telemetry, 1 Hz heartbeat)
 DEFAULT_STATUS_WAIT_S = 1.5
-INSECURE_STATE_FILE = "corequad-gs-insecure.epoch"  # --insecure without --state: in the cwd
-# Defaults of the options that both "send" and its command accept (see _link_options)
+# Defaults of the options that both "send" and its command accept (see _link_options); the
+# session's own come from SessionOptions
 _DEFAULTS: dict[str, Any] = {
     "drone": "all",
-    "port": DEFAULT_PORT,
-    "baud": DEFAULT_BAUD,
     "timeout": DEFAULT_TIMEOUT_S,
     "listen": DEFAULT_LISTEN_S,
-    "key": None,
-    "insecure": False,
-    "state": None,
-    "log": DEFAULT_LOG_PATH,
     "json": False,
     "wait": DEFAULT_STATUS_WAIT_S,
 }
@@ -72,23 +53,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def package_version() -> str:
-    try:
-        return metadata.version("corequad")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
-def _version_tuple() -> tuple[int, int, int]:
-    parts = package_version().split("+")[0].split(".")
-    try:
-        numbers = [int(p) for p in parts[:3]]
-    except ValueError:
-        return (0, 0, 0)
-    numbers += [0] * (3 - len(numbers))
-    return (numbers[0] & 0xFF, numbers[1] & 0xFF, numbers[2] & 0xFF)
 
 
 # -- argument types ---------------------------------------------------------------------
@@ -135,16 +99,6 @@ def _drones(text: str) -> str | list[int]:
     return sorted(set(ids))
 
 
-def _baud(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive baud rate, got {text!r}")
-    return value
-
-
 def _metres(text: str) -> float:
     return _number(text, "metres")
 
@@ -152,75 +106,12 @@ def _metres(text: str) -> float:
 # -- the parser -------------------------------------------------------------------------
 
 
-def add_session_options(parser: argparse.ArgumentParser) -> None:
-    """The options of a session with the ground ESP32, with their defaults, for a subcommand
-    that has no parent parser (console, gateway): ``--port``, ``--baud``, ``--key FILE |
-    --insecure``, ``--state``, ``--log``."""
-    parser.add_argument(
-        "--port",
-        default=DEFAULT_PORT,
-        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
-        f"(default {DEFAULT_PORT})",
-    )
-    parser.add_argument(
-        "--baud", type=_baud, default=DEFAULT_BAUD, help=f"baud rate (default {DEFAULT_BAUD})"
-    )
-    keys = parser.add_mutually_exclusive_group()
-    keys.add_argument("--key", metavar="FILE", help="the fleet key file (keygen)")
-    keys.add_argument(
-        "--insecure",
-        action="store_true",
-        help="use the published all-zero key: bench tests only, anyone can command the fleet",
-    )
-    parser.add_argument(
-        "--state",
-        metavar="FILE",
-        help="where the ground station's epoch is kept (default: the key file + .epoch; "
-        f"with --insecure {INSECURE_STATE_FILE})",
-    )
-    parser.add_argument(
-        "--log",
-        metavar="FILE",
-        default=DEFAULT_LOG_PATH,
-        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
-    )
-
-
 def _link_options(*, with_send: bool, with_status: bool) -> argparse.ArgumentParser:
     """Options shared by send, its commands and status. Defaults are SUPPRESS so that an
     option given before a send command survives the command's parser; _DEFAULTS fills in."""
     common = argparse.ArgumentParser(add_help=False)
     S = argparse.SUPPRESS
-    common.add_argument(
-        "--port",
-        default=S,
-        help=f"the ground ESP32: a device or pyserial URL such as socket://HOST:PORT "
-        f"(default {DEFAULT_PORT})",
-    )
-    common.add_argument(
-        "--baud", type=_baud, default=S, help=f"serial baud rate (default {DEFAULT_BAUD})"
-    )
-    keys = common.add_mutually_exclusive_group()
-    keys.add_argument("--key", metavar="FILE", default=S, help="the fleet key file (keygen)")
-    keys.add_argument(
-        "--insecure",
-        action="store_true",
-        default=S,
-        help="use the published all-zero key: bench tests only, anyone can command the fleet",
-    )
-    common.add_argument(
-        "--state",
-        metavar="FILE",
-        default=S,
-        help="where the ground station's epoch is kept (default: the key file + .epoch; "
-        f"with --insecure {INSECURE_STATE_FILE})",
-    )
-    common.add_argument(
-        "--log",
-        metavar="FILE",
-        default=S,
-        help=f"fleet log to append to (default {DEFAULT_LOG_PATH})",
-    )
+    add_session_options(common, suppress=True)
     common.add_argument("--json", action="store_true", default=S, help="print JSON")
     if with_send:
         common.add_argument(
@@ -393,95 +284,8 @@ def _opt(args: argparse.Namespace, name: str) -> Any:
     return getattr(args, name, _DEFAULTS[name])
 
 
-def _warn(message: str) -> None:
-    print(f"{PROG}: warning: {message}", file=sys.stderr)
-
-
-def _load_key(args: argparse.Namespace) -> fleet.FleetKey:
-    key_path, insecure = _opt(args, "key"), _opt(args, "insecure")
-    if key_path is not None and insecure:
-        raise UsageError("--key and --insecure exclude each other")
-    if insecure:
-        _warn("--insecure: the published all-zero fleet key; anyone can command this fleet")
-        return fleet.FleetKey.insecure()
-    if key_path is None:
-        raise UsageError(
-            "a fleet key is required: --key FILE (corequad-gs keygen), or --insecure for "
-            "the published bench key"
-        )
-    try:
-        with open(key_path, encoding="utf-8") as f:
-            text = f.read()
-    except OSError as exc:
-        raise JobError(f"cannot read key file {key_path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise JobError(f"key file {key_path}: not a text file") from None
-    try:
-        return fleet.parse_key_file(text)
-    except ValueError as exc:
-        raise JobError(f"{key_path}: {exc}") from None
-
-
-def _epoch(args: argparse.Namespace) -> int:
-    state = _opt(args, "state")
-    if state is None:
-        key_path = _opt(args, "key")
-        state = f"{key_path}.epoch" if key_path is not None else INSECURE_STATE_FILE
-    try:
-        return reserve_epoch(state, time.time())
-    except (OSError, ValueError) as exc:
-        _warn(f"epoch state {state}: {exc}; using the clock alone")
-        return choose_epoch(None, time.time())
-
-
-class _Session:
-    """The key, epoch, log, link and fleet of one send/status run."""
-
-    def __init__(self, args: argparse.Namespace, name: str) -> None:
-        self.key = _load_key(args)
-        log_path = _opt(args, "log")
-        try:
-            self.log = FleetLog(log_path)
-        except OSError as exc:
-            raise JobError(f"cannot open fleet log {log_path}: {exc.strerror or exc}") from None
-        epoch = _epoch(args)
-        self.fleet = Fleet(self.key, epoch=epoch, firmware=_version_tuple())
-        self.port = _opt(args, "port")
-        link = RelayLink(self.port, baudrate=_opt(args, "baud"))
-        self.gs = GroundStation(link, self.fleet, self.log)
-        self.gs.add_listener(self._tell)
-        self.log.write(
-            "session_start",
-            cli=name,
-            argv=sys.argv[1:],
-            port=self.port,
-            epoch=epoch,
-            fleet_id=f"0x{self.key.fleet_id:08x}",
-            insecure=self.key.is_insecure,
-            version=package_version(),
-        )
-        try:
-            self.gs.open()
-        except LinkError as exc:
-            self.close(1)
-            raise JobError(str(exc)) from None
-
-    @staticmethod
-    def _tell(event: FleetEvent | LinkEvent) -> None:
-        """Warnings the operator must see now (results are printed at the end)."""
-        if isinstance(event, LinkEvent):
-            if event.kind in ("link_lost", "link_reconnect_failed"):
-                _warn(event.message)
-            return
-        if event.kind in ("drone_reboot", "relay_boot") or (
-            event.kind in ("relay_status", "relay_log") and event.level in ("warning", "error")
-        ):
-            _warn(event.message)
-
-    def close(self, code: int) -> None:
-        self.gs.flush()
-        self.log.write("session_end", exit=code, rejects=dict(self.fleet.rejects))
-        self.gs.close()
+def _session(args: argparse.Namespace, name: str) -> Session:
+    return Session(SessionOptions.from_args(args), name)
 
 
 def _build_command(args: argparse.Namespace) -> fleet.Command:
@@ -521,7 +325,7 @@ def cmd_send(args: argparse.Namespace) -> int:
     cmd = _build_command(args)
     drones = _opt(args, "drone")
     timeout, listen = _opt(args, "timeout"), _opt(args, "listen")
-    session = _Session(args, "send")
+    session = _session(args, "send")
     gs, code = session.gs, 1
     try:
         to_all = drones == "all"
@@ -572,7 +376,7 @@ def _ids(ids: list[int]) -> str:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    session = _Session(args, "status")
+    session = _session(args, "status")
     code = 1
     try:
         session.gs.run_for(_opt(args, "wait"))
@@ -658,6 +462,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except UsageError as exc:
         parser.exit(2, f"{PROG}: error: {exc}\n")
+    except SessionError as exc:
+        if exc.exit_code == 2:
+            parser.exit(2, f"{PROG}: error: {exc}\n")
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     except JobError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1

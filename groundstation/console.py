@@ -46,16 +46,13 @@ from groundstation.fleet import (
     DEFAULT_TIMEOUT_S,
     SILENT_AFTER_S,
     CommandHandle,
-    Fleet,
     FleetEvent,
 )
 from groundstation.link import (
     GroundStation,
-    LinkError,
     LinkEvent,
-    RelayLink,
 )
-from groundstation.log import FleetLog
+from groundstation.session import PROG, Session, SessionError, SessionOptions, add_session_options
 from protocol import fleet as fp
 
 __all__ = [
@@ -74,7 +71,6 @@ __all__ = [
     "run_from_args",
 ]
 
-PROG = "corequad-gs"
 ABORT_KEY = "f1"  # an F-key: never typed by accident, not eaten by the Input or by tmux
 STEP_INTERVAL_S = 0.02  # GroundStation.step() from a timer
 REFRESH_INTERVAL_S = 0.25  # the drone table and the status line
@@ -831,8 +827,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the console's options to ``parser`` (a ``corequad-gs console`` subparser):
     ``--port``, ``--baud``, ``--key FILE | --insecure``, ``--state``, ``--log``,
     ``--timeout``, ``--stale``, ``--telemetry-log``."""
-    from groundstation.cli import add_session_options  # here: cli imports this module
-
     add_session_options(parser)
     parser.add_argument(
         "--timeout",
@@ -860,18 +854,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class ConsoleSession:
-    """The key, epoch, fleet log, link and fleet of one console run (see
-    :func:`open_session`). ``close(code)`` writes ``session_end`` and closes the link and
-    the log (idempotent)."""
+    """The session of one console run (``groundstation.session.Session``: key, epoch, fleet
+    log, link and fleet) with the console's timing (see :func:`open_session`).
+    ``close(code)`` writes ``session_end`` and closes the link and the log (idempotent)."""
 
-    def __init__(
-        self, gs: GroundStation, log: FleetLog, *, command_timeout: float, stale_after: float
-    ) -> None:
-        self.gs = gs
-        self.log = log
+    def __init__(self, session: Session, *, command_timeout: float, stale_after: float) -> None:
+        self.session = session
+        self.gs = session.gs
+        self.log = session.log
         self.command_timeout = command_timeout
         self.stale_after = stale_after
-        self._closed = False
 
     def app(self, **kwargs: Any) -> ConsoleApp:
         """A :class:`ConsoleApp` over this session's ground station."""
@@ -880,12 +872,7 @@ class ConsoleSession:
         return ConsoleApp(self.gs, **kwargs)
 
     def close(self, code: int = 0) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self.gs.flush()
-        self.log.write("session_end", exit=code, rejects=dict(self.gs.fleet.rejects))
-        self.gs.close()
+        self.session.close(code)
 
     def __enter__(self) -> ConsoleSession:
         return self
@@ -898,43 +885,17 @@ def open_session(args: argparse.Namespace) -> ConsoleSession:
     """Load the key (``--key`` or ``--insecure``; neither is refused), reserve the epoch,
     open the fleet log (``session_start``) and the link. :class:`ConsoleError` if any of
     that fails."""
-    from groundstation import cli  # here: cli imports this module to wire the subcommand
-
     try:
-        key = cli._load_key(args)
-    except cli.UsageError as exc:
-        raise ConsoleError(str(exc), 2) from None
-    except cli.JobError as exc:
-        raise ConsoleError(str(exc), 1) from None
-    try:
-        log = FleetLog(args.log)
-    except OSError as exc:
-        raise ConsoleError(f"cannot open fleet log {args.log}: {exc.strerror or exc}") from None
-    epoch = cli._epoch(args)
-    fleet = Fleet(key, epoch=epoch, firmware=cli._version_tuple(), silent_after=args.stale)
-    try:
-        link = RelayLink(args.port, baudrate=args.baud)
-    except ValueError as exc:
-        log.close()
-        raise ConsoleError(str(exc), 2) from None
-    gs = GroundStation(link, fleet, log, telemetry_log_interval=args.telemetry_log)
-    log.write(
-        "session_start",
-        cli="console",
-        argv=sys.argv[1:],
-        port=args.port,
-        epoch=epoch,
-        fleet_id=f"0x{key.fleet_id:08x}",
-        insecure=key.is_insecure,
-        version=cli.package_version(),
-    )
-    session = ConsoleSession(gs, log, command_timeout=args.timeout, stale_after=args.stale)
-    try:
-        gs.open()
-    except LinkError as exc:
-        session.close(1)
-        raise ConsoleError(str(exc)) from None
-    return session
+        session = Session(
+            SessionOptions.from_args(args),
+            "console",
+            silent_after=args.stale,
+            telemetry_log_interval=args.telemetry_log,
+            warn_events=False,  # the console's log pane shows them
+        )
+    except SessionError as exc:
+        raise ConsoleError(str(exc), exc.exit_code) from None
+    return ConsoleSession(session, command_timeout=args.timeout, stale_after=args.stale)
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -86,6 +86,11 @@ NOMINAL_DRONE_RATE_HZ = 11.0  # §7.1: 10 Hz TELEMETRY + 1 Hz HEARTBEAT
 MAX_STALE_RETRIES = 3  # STALE_COMMAND answers retried at once before giving up
 # ACKs of a finished command are still recognised (as late) for this long
 _SENT_MEMORY_S = 60.0
+# After the port (re)opens, nothing is sent until the relay has answered (its BOOT status, or
+# the reply to the link's STATUS_REQUEST): bytes written while an ESP32 resets are lost, and a
+# command re-sent on the BOOT that follows would reach the drones twice. A relay that never
+# answers is written to anyway after this long.
+RELAY_READY_TIMEOUT_S = 2.0
 _TX_MEMORY = 1024  # RADIO_TX handles remembered for their TX_STATUS
 
 # Per-drone result states
@@ -715,6 +720,7 @@ class Fleet:
         self._sent: OrderedDict[int, tuple[CommandHandle, int | None, float]] = OrderedDict()
         self._active: list[CommandHandle] = []
         self._handle_ids = 0
+        self._relay_ready_by: float | None = None  # set while waiting for the relay to answer
         self._emit("epoch", message=f"ground station epoch {epoch}", data={"epoch": epoch})
 
     # -- small helpers ----------------------------------------------------------------
@@ -990,7 +996,10 @@ class Fleet:
         previous, self.relay = self.relay, frame
         info = {"mac": format_mac(frame.mac), "channel": frame.channel, "boot": boot,
                 "link_version": frame.link_version}  # fmt: skip
-        if boot:
+        if not self.relay_ready:
+            self._relay_ready_by = None  # it answers: what waited goes now, once
+            self.resend_pending(now)
+        elif boot:
             self.resend_pending(now)  # what was queued in the relay is gone
         if boot and previous is not None:
             self._emit(
@@ -1017,6 +1026,16 @@ class Fleet:
                 f"this ground station {sl.SERIAL_LINK_VERSION}",
                 now=now,
             )
+
+    def link_connected(self, now: float | None = None) -> None:
+        """The port to the relay was (re)opened: hold every frame until the relay answers
+        (:data:`RELAY_READY_TIMEOUT_S` at most), then send what is pending, once."""
+        self._relay_ready_by = self._now(now) + RELAY_READY_TIMEOUT_S
+
+    @property
+    def relay_ready(self) -> bool:
+        """Whether frames go out (False between a (re)connect and the relay's answer)."""
+        return self._relay_ready_by is None
 
     def resend_pending(self, now: float | None = None) -> None:
         """Make every pending attempt due now (after the link or the relay came back: what
@@ -1130,6 +1149,11 @@ class Fleet:
         frames to send, most urgent first (ABORT, LAND, other commands, heartbeats)."""
         now = self._now(now)
         out: list[sl.RadioTx] = []
+        if self._relay_ready_by is not None:
+            if now < self._relay_ready_by:
+                return out  # the relay has not answered since the port opened
+            self._relay_ready_by = None
+            self.resend_pending(now)
         self._poll_commands(now, out)
         self._poll_heartbeats(now, out)
         self._poll_silence(now)
@@ -1144,6 +1168,8 @@ class Fleet:
         """The clock time at which :meth:`poll` next has something to do (≤ the next
         heartbeat), so a loop can sleep until then or until the link has bytes."""
         now = self._now(now)
+        if self._relay_ready_by is not None:
+            return max(now, self._relay_ready_by)  # or sooner: the relay's answer wakes the loop
         due = now if self._next_heartbeat is None else self._next_heartbeat
         for handle in self._active:
             if handle._broadcast_due:

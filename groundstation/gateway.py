@@ -99,6 +99,7 @@ from groundstation.fleet import (
     result_name,
 )
 from groundstation.link import GroundStation
+from groundstation.session import PROG, Session, SessionError, SessionOptions, add_session_options
 from protocol import fleet as fp
 from protocol import mavlink as mav
 
@@ -988,8 +989,6 @@ def add_arguments(parser: argparse.ArgumentParser, *, link_options: bool = True)
     )
     if not link_options:
         return
-    from groundstation.cli import add_session_options  # here: cli imports this module
-
     add_session_options(parser)
 
 
@@ -997,18 +996,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Run the gateway for parsed ``args`` (:func:`add_arguments`) until ``--duration``
     passed or Ctrl-C (exit 0). Errors are one line on stderr: 2 for a bad command line
     found late (no key), 1 for a failed job (port, endpoint or tlog cannot be opened)."""
-    from groundstation import cli  # here, not at import: cli imports this module
-
-    prog = f"{cli.PROG} gateway"
+    prog = f"{PROG} gateway"
     endpoints = list(args.mavlink or [MavlinkEndpoint(DEFAULT_MAVLINK_URL)])
     try:
-        session = cli._Session(args, "gateway")
-    except cli.UsageError as exc:
+        session = Session(SessionOptions.from_args(args), "gateway")
+    except SessionError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except cli.JobError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 1
+        return exc.exit_code
     code = 1
     gateway: MavlinkGateway | None = None
     try:

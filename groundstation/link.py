@@ -12,8 +12,11 @@ link is down are dropped and counted: the fleet's retries cover commands.
 :class:`GroundStation` is the glue a CLI or console drives from one loop: ``step()`` reads
 the link, feeds the :class:`groundstation.fleet.Fleet`, sends what it polls, writes the
 events to the :class:`groundstation.log.FleetLog` and hands them to listeners;
-``run_until(predicate, timeout)`` repeats it. The fleet keeps its state across reconnects
-(and re-sends what is pending when the link or the relay comes back).
+``run_until(predicate, timeout)`` repeats it. The fleet keeps its state across reconnects:
+after the port opens it holds every frame until the relay answers (its BOOT status or the
+reply to the STATUS_REQUEST; ``groundstation.fleet.RELAY_READY_TIMEOUT_S`` at most), then
+re-sends what is pending once, so a command is not written into a relay that is still
+resetting, nor re-sent twice (on the reconnect and again on the BOOT that follows it).
 """
 
 from __future__ import annotations
@@ -360,8 +363,8 @@ class GroundStation:
 
     def _dispatch(self, now: float | None = None) -> None:
         for event in self.link.drain_events():
-            if event.kind == "link_connected" and self.link.connects > 1:
-                self.fleet.resend_pending(now)
+            if event.kind == "link_connected":
+                self.fleet.link_connected(now)
             if self.log is not None:
                 self.log.write(event.kind, message=event.message, port=self.link.port)
             for fn in self._listeners:

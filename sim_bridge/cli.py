@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import sys
-from collections import Counter
 from collections.abc import Sequence
 from importlib import metadata
 
@@ -47,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    from sim_bridge.decode import PROTOCOLS
+    from sim_bridge.logs.capture import PROTOCOLS
 
     sil = sub.add_parser(
         "sil",
@@ -193,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     vectors.add_argument("--seed", type=int, default=2026, help="input seed (default 2026)")
     vectors.set_defaults(func=cmd_vectors)
 
-    from sim_bridge.record import SCENARIOS
+    from sim_bridge.runs.record import SCENARIOS
 
     record = sub.add_parser(
         "record",
@@ -266,7 +265,7 @@ VARIANT_NAMES = ("equations", "thesis_listing")
 
 
 def _speeds(text: str) -> list[float]:
-    from sim_bridge.sweep import parse_speeds
+    from sim_bridge.studies.sweep import parse_speeds
 
     try:
         return parse_speeds(text)
@@ -292,7 +291,7 @@ def _names(choices: Sequence[str], what: str):
 
 
 def _contact_sets() -> tuple[str, ...]:
-    from sim_bridge.contact import CONTACT_SETS
+    from sim_bridge.world.contact import CONTACT_SETS
 
     return tuple(CONTACT_SETS)
 
@@ -311,7 +310,7 @@ def _cor_values(text: str) -> list[float]:
 
 
 def _fit_names(text: str) -> tuple[str, ...]:
-    from sim_bridge.fit import parse_fit
+    from sim_bridge.studies.fit import parse_fit
 
     try:
         return parse_fit(text)
@@ -336,10 +335,8 @@ def _add_sweep(sub) -> None:
             "udpout:HOST:PORT, tcp:HOST:PORT, or a serial device with ,BAUD."
         ),
     )
-    from sim_bridge import hil as hil_module
-
-    hil_module.add_arguments(hil)
-    hil.set_defaults(func=lambda args: hil_module.run_from_args(args))
+    _add_hil_arguments(hil)
+    hil.set_defaults(func=cmd_bridge_hil)
 
     sweep = sub.add_parser(
         "sweep",
@@ -391,6 +388,85 @@ def _add_sweep(sub) -> None:
     cor.add_argument("--no-plot", action="store_true", help="write no plot")
     cor.add_argument("--quiet", action="store_true", help="no progress bar")
     cor.set_defaults(func=cmd_sweep_cor)
+
+
+def _add_hil_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``corequad-sim bridge hil`` (the defaults are ``HilOptions``'s)."""
+    from sim_bridge.fc.hil import DEFAULT_BAUD, LINK_EVIDENCE, TICK_S
+    from sim_bridge.world.scenarios import SCENARIOS
+
+    parser.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="URL",
+        help="pymavlink connection: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+        "tcpin:HOST:PORT (PX4 SITL connects to tcpin:127.0.0.1:4560), or a serial device "
+        "/dev/ttyACM0[,BAUD] (HITL)",
+    )
+    parser.add_argument(
+        "--baud", type=_positive_int, default=None, help=f"serial baud (default {DEFAULT_BAUD})"
+    )
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="wait for the FC's HIL_ACTUATOR_CONTROLS after each HIL_SENSOR before stepping",
+    )
+    parser.add_argument(
+        "--duration",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the scenario's duration)",
+    )
+    parser.add_argument(
+        "--scenario",
+        default="hover",
+        choices=sorted(SCENARIOS),
+        help="the world (obstacles, parameters) to fly in; the FC flies (default hover)",
+    )
+    parser.add_argument("--sensor-hz", type=_positive_float, default=250.0, metavar="N")
+    parser.add_argument("--gps-hz", type=_positive_float, default=10.0, metavar="N")
+    parser.add_argument("--state-hz", type=_positive_float, default=50.0, metavar="N")
+    parser.add_argument(
+        "--dt", type=_positive_float, default=TICK_S, metavar="S", help="plant step (1 ms)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--noise-scale",
+        type=_non_negative_float,
+        default=1.0,
+        metavar="K",
+        help="sensor noise × K (thesis table 4.1 at 1; 0 = exact values)",
+    )
+    parser.add_argument(
+        "--link-timeout",
+        type=_non_negative_float,
+        default=3.0,
+        metavar="S",
+        help="link lost after S s without proof of life (0 = never)",
+    )
+    parser.add_argument(
+        "--link-evidence",
+        choices=LINK_EVIDENCE,
+        default="any",
+        help="what proves the FC alive: any of its messages, or heartbeats only",
+    )
+    parser.add_argument("--lockstep-timeout", type=_positive_float, default=1.0, metavar="S")
+    parser.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="pace against the wall clock (default: yes unless --lockstep)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def cmd_bridge_hil(args: argparse.Namespace) -> int:
+    from dataclasses import fields
+
+    from sim_bridge.runs.hil import HilOptions, run_hil
+
+    return run_hil(HilOptions(**{f.name: getattr(args, f.name) for f in fields(HilOptions)}))
 
 
 def _add_fit(sub) -> None:
@@ -454,7 +530,7 @@ def _add_fit(sub) -> None:
 def cmd_sweep_cor(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sim_bridge.sweep import sweep_cor, write_csv
+    from sim_bridge.studies.sweep import sweep_cor, sweep_failures, sweep_report, write_csv
 
     try:
         rows = sweep_cor(
@@ -475,68 +551,25 @@ def cmd_sweep_cor(args: argparse.Namespace) -> int:
             write_csv(rows, Path(args.csv))
             written.append(args.csv)
         if not args.no_plot:
-            from sim_bridge.plots import plot_cor_sweep
+            from sim_bridge.studies.plots import plot_sweep
 
-            plot_rows = [r for r in rows if r["error"] is None]
-            title = "CoR against impact speed: wall scenario"
-            if len({r["label"] for r in rows}) == 1:
-                title += f" ({rows[0]['contact_set']} set, {rows[0]['contact_variant']})"
-            written.append(plot_cor_sweep(plot_rows, Path(args.plot or "sweep-cor.png"), title))
+            written.append(plot_sweep(rows, Path(args.plot or "sweep-cor.png")))
     except OSError as exc:
         raise JobError(f"cannot write: {exc}") from None
-    labels = list(dict.fromkeys(r["label"] for r in rows))
-    for label in labels:
-        if len(labels) > 1:
-            print(f"{label}:")
-        print("  speed_mps  impact_mps  cor     start_x_m  duration_s  peak_n  pitch_deg  kept")
-        for r in rows:
-            if r["label"] != label:
-                continue
-            if r["error"] is not None:
-                print(f"  {r['speed_mps']:<9g}  failed: {r['error']}")
-                continue
-            cells = (
-                (r["impact_speed_mps"], ".3f", 10),
-                (r["cor"], ".4f", 6),
-                (r["contact_start_x_m"], ".4f", 9),
-                (r["impact_duration_s"], ".3f", 10),
-                (r["peak_contact_force_n"], ".1f", 6),
-                (r["approach_pitch_deg"], ".1f", 9),
-                (r["control_kept"], "", 0),
-            )
-            text = "  ".join(f"{_fmt(v, spec):<{w}}" for v, spec, w in cells)
-            print(f"  {r['speed_mps']:<9g}  {text}".rstrip())
-            if r["contacts"] == 0:
-                print("             no wall contact: the drone never reached the wall")
-            if r["note"]:
-                print(f"             note: {r['note']}")
+    print("\n".join(sweep_report(rows)))
     for path in written:
         print(f"wrote {path}")
-    failed = [r for r in rows if r["error"] is not None]
+    failed = sweep_failures(rows)
     if failed:
-        raise JobError(
-            f"{len(failed)} of {len(rows)} runs failed: "
-            + "; ".join(
-                f"{r['speed_mps']:g} m/s"
-                + (f" ({r['label']})" if r["label"] else "")
-                + f": {r['error']}"
-                for r in failed
-            )
-        )
+        raise JobError(failed)
     return 0
-
-
-def _fmt(value: object, spec: str) -> str:
-    if value is None:
-        return "-"
-    return format(value, spec) if spec else str(value)
 
 
 def cmd_fit_contact(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sim_bridge.fit import FitError, format_report, stderr_log, write_calibrated
-    from sim_bridge.fit import fit_contact as run_fit
+    from sim_bridge.studies.fit import FitError, format_report, stderr_log, write_calibrated
+    from sim_bridge.studies.fit import fit_contact as run_fit
 
     cor = args.cor[0] if len(args.cor) == 1 else args.cor
     if len(args.cor) not in (1, len(args.speeds)):
@@ -588,7 +621,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
     if args.fleet is not None:
         return _sil_fleet(args)
 
-    from sim_bridge.sil import SilConfig, run
+    from sim_bridge.runs.sil import SilConfig, run
 
     config = SilConfig(
         scenario=args.scenario,
@@ -620,7 +653,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
     written = []
     try:
         if not args.no_plot:
-            from sim_bridge.plots import plot_run
+            from sim_bridge.studies.plots import plot_run
 
             written.append(plot_run(result, Path(args.plot or f"sil-{args.scenario}.png")))
         if args.out:
@@ -630,11 +663,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_json(), separators=(",", ":")))
         return 0
-    print(f"{result.scenario.name}: {result.scenario.description} (seed {args.seed}, "
-          f"{args.sensors} sensors, fc {args.fc})")  # fmt: skip
-    width = max(len(k) for k in result.metrics)
-    for name, value in result.metrics.items():
-        print(f"  {name:<{width}}  {value}")
+    print("\n".join(result.report_lines()))
     if args.record:
         written.append(Path(args.record))
     for path in written:
@@ -645,7 +674,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
 def _sil_fleet(args: argparse.Namespace) -> int:
     """``sil --fleet N``: the simulated fleet in real time until Ctrl-C or --duration."""
     from protocol.fleet import parse_key_file
-    from sim_bridge.fleet_sil import FleetConfig, FleetSil
+    from sim_bridge.runs.fleet import FleetConfig, FleetSil
 
     if (args.key is None) == (not args.insecure):
         raise JobError("--fleet needs the fleet key: --key FILE (corequad-gs keygen), or "
@@ -675,15 +704,7 @@ def _sil_fleet(args: argparse.Namespace) -> int:
         pass
     finally:
         sim.close()
-    j = sim.jitter()
-    from protocol.fleet import MODE_NAMES
-
-    p99 = j.get("tick_jitter_p99_us")
-    print(f"stopped after {sim.ticks / 1000:.1f} s; tick jitter p99 {p99} µs, "
-          f"{j.get('missed_ticks')} missed ticks")  # fmt: skip
-    for d in sim.snapshot():
-        print(f"  drone {d['id']}: {MODE_NAMES.get(d['mode'], d['mode'])}, position "
-              f"{d['position_ned_m']}{', CRASHED' if d['crashed'] else ''}")  # fmt: skip
+    print("\n".join(sim.report_lines()))
     return 0
 
 
@@ -707,12 +728,22 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} is not a number >= 0")
+    return value
+
+
 class JobError(Exception):
     """A job failed for a reason the user can act on; printed as one line, exit 1."""
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
-    from sim_bridge.decode import decode_stream, format_lines, message_key, summary
+    from sim_bridge.logs.capture import decode_capture
 
     if args.file == "-":
         stream = sys.stdin.buffer
@@ -721,19 +752,8 @@ def cmd_decode(args: argparse.Namespace) -> int:
             stream = open(args.file, "rb")  # noqa: SIM115 - closed in the finally below
         except OSError as exc:
             raise JobError(f"cannot read {args.file}: {exc.strerror or exc}") from None
-    counts: Counter[str] = Counter()
     try:
-        messages, parser = decode_stream(stream, args.protocol)
-
-        def counted():
-            for msg in messages:
-                counts[message_key(msg)] += 1
-                yield msg
-
-        out = sys.stdout
-        for line in format_lines(counted(), args.json):
-            out.write(line + "\n")
-        out.flush()
+        summary = decode_capture(stream, args.protocol, sys.stdout, args.json)
     except OSError as exc:
         if isinstance(exc, BrokenPipeError):
             raise
@@ -741,14 +761,14 @@ def cmd_decode(args: argparse.Namespace) -> int:
     finally:
         if stream is not sys.stdin.buffer:
             stream.close()
-    sys.stderr.write("\n".join(summary(counts, parser.stats)) + "\n")
+    sys.stderr.write("\n".join(summary) + "\n")
     return 0
 
 
 def cmd_vectors(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sim_bridge.vectors import write_vectors
+    from sim_bridge.studies.vectors import write_vectors
 
     try:
         paths = write_vectors(Path(args.out), args.steps, args.seed)
@@ -760,7 +780,7 @@ def cmd_vectors(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from sim_bridge.record import record
+    from sim_bridge.runs.record import record, record_report
 
     try:
         result = record(
@@ -774,22 +794,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise JobError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     except ValueError as exc:
         raise JobError(str(exc)) from None
-    try:
-        size = f", {os.path.getsize(args.out)} bytes"
-    except OSError:
-        size = ""
-    d = result.drivers
-    print(
-        f"recorded {result.scenario}, {result.seconds:g} s ({result.ticks} ticks of "
-        f"{result.tick_us} µs, seed {args.seed}, noise {'off' if args.no_noise else 'on'}) "
-        f"to {args.out}: {result.events} events{size}"
-    )
-    print(
-        f"  drivers: baro {d.baro.seq} pressures {d.baro.health.name}, compass "
-        f"{d.compass.seq} samples {d.compass.health.name}, gnss seq {d.gnss.seq} "
-        f"{d.gnss.health.name} ({d.gnss.state})"
-    )
-    print(f"  snapshots: {result.trace.count} changes, digest {result.trace.digest}")
+    print("\n".join(record_report(result, args.out, args.seed, not args.no_noise)))
     return 0
 
 
@@ -815,15 +820,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _replay_decode(args: argparse.Namespace) -> int:
-    from sim_bridge.replay import LogDecoder, format_record
+    from sim_bridge.logs.decode import decode_log_to
 
     stream = _open_binary(args.log, "log")
     try:
-        decoder = LogDecoder(stream)
-        out = sys.stdout
-        for record in decoder:
-            out.write(format_record(record, args.json) + "\n")
-        out.flush()
+        summary = decode_log_to(stream, sys.stdout, args.json)
     except ValueError as exc:  # CqlogError: a bad header or a corrupt line
         raise JobError(str(exc)) from None
     except OSError as exc:
@@ -832,15 +833,14 @@ def _replay_decode(args: argparse.Namespace) -> int:
         raise JobError(f"cannot read log {args.log}: {exc.strerror or exc}") from None
     finally:
         stream.close()
-    sys.stderr.write("\n".join(decoder.summary()) + "\n")
+    sys.stderr.write("\n".join(summary) + "\n")
     return 0
 
 
 def _replay_rerun(args: argparse.Namespace) -> int:
     import json
 
-    from sim_bridge.replay import rerun, rerun_report
-    from sim_bridge.sil_replay import is_sil_log, rerun_sil, sil_rerun_report
+    from sim_bridge.logs.rerun import is_sil_log, rerun, rerun_report, rerun_sil, sil_rerun_report
 
     try:
         if is_sil_log(args.log):  # the whole firmware on a SIL flight
@@ -861,22 +861,18 @@ def _replay_rerun(args: argparse.Namespace) -> int:
 
 
 def _replay_gps_raw(args: argparse.Namespace) -> int:
-    from sim_bridge.replay import decode_gps_raw, format_record, gps_raw_summary
+    from sim_bridge.logs.decode import decode_gps_raw_to
 
     stream = _open_binary(args.gps_raw, "capture")
     try:
-        records, decoder = decode_gps_raw(stream)
-        out = sys.stdout
-        for record in records:
-            out.write(format_record(record, args.json) + "\n")
-        out.flush()
+        summary = decode_gps_raw_to(stream, sys.stdout, args.json)
     except OSError as exc:
         if isinstance(exc, BrokenPipeError):
             raise
         raise JobError(f"cannot read capture {args.gps_raw}: {exc.strerror or exc}") from None
     finally:
         stream.close()
-    sys.stderr.write("\n".join(gps_raw_summary(decoder)) + "\n")
+    sys.stderr.write("\n".join(summary) + "\n")
     return 0
 
 

@@ -79,7 +79,7 @@ the atmosphere the simulation uses. Per sample the firmware does not compute a p
 set-up (when the ground reference is taken) :class:`AltitudeTable` tabulates h, Q16, every
 64 Pa of p − p0 over −32768..+8192 Pa (641 int32, 2.5 KB; at sea level that is about
 +3170..−640 m) with floats, and each sample is an integer interpolation (int64 product).
-Its error against the exact formula (tests/test_ms5611.py checks each bound): over
+Its error against the exact formula (tests/firmware/drivers/test_ms5611.py checks each bound): over
 −100..+1000 m relative, below 0.6 mm for grounds from sea level to 1000 m (90..110 kPa) and
 below 2 mm for any ground down to 50 kPa (5.5 km); over the whole table below 1 mm (90..110
 kPa), 1 cm for a 50 kPa ground (where it reaches 7 km up). Outside the table the end

@@ -99,8 +99,8 @@ Against the local tangent plane at home (geodetic → ECEF → NED) the horizont
 flat-Earth map is at most about 0.58·d²·tan φ / R at a distance d (the meridians converge and
 the parallels curve away from the plane; nothing at the equator): at the thesis site (40°)
 0.8 mm within 100 m of home, 7 mm within 300 m, 8 cm at 1 km (16 cm at 60°), checked by
-``tests/test_neo_m8.py``. For the thesis's 10 m square it is far below the receiver's
-1e-7° (1.1 cm) resolution; the same test bounds the error over every latitude to ±80°.
+``tests/firmware/drivers/test_neo_m8.py``. For the thesis's 10 m square it is far below the
+receiver's 1e-7° (1.1 cm) resolution; the same test bounds the error over every latitude to ±80°.
 Down is deliberately the height difference, not the tangent plane's down, which drops below
 the horizon by d²/2R (0.8 mm at 100 m, 7.8 cm at 1 km). Q16 metres saturate at ±32.7 km
 from home (``sat``).

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Protocol
 
 from firmware_ref.hal import I2cBusStuck, I2cNack
-from sim_bridge.clock import SimClock
+from sim_bridge.world.clock import SimClock
 
 __all__ = ["I2cDevice", "VirtualI2cBus"]
 

@@ -53,8 +53,8 @@ import math
 import random
 from collections.abc import Sequence
 
-from sim_bridge.truth import Truth
-from sim_bridge.world import rotation_body_to_ned
+from sim_bridge.world.environment import rotation_body_to_ned
+from sim_bridge.world.truth import Truth
 
 __all__ = ["DEFAULT_MOUNTING", "Ist8310Chip", "mounting_matrix"]
 

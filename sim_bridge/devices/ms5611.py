@@ -60,7 +60,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 
 from firmware_ref.hal import I2cNack
-from sim_bridge.truth import Truth
+from sim_bridge.world.truth import Truth
 
 __all__ = [
     "CONVERSION_TIME_US",

@@ -59,9 +59,9 @@ from collections import Counter, deque
 from collections.abc import Iterable
 
 from protocol import nmea, ubx
-from sim_bridge.clock import SimClock
 from sim_bridge.devices.uart import DeviceUart
-from sim_bridge.truth import Truth
+from sim_bridge.world.clock import SimClock
+from sim_bridge.world.truth import Truth
 
 __all__ = ["FACTORY_BAUD", "SUPPORTED_BAUDS", "NeoM8Device"]
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 
-from sim_bridge.clock import SimClock
+from sim_bridge.world.clock import SimClock
 
 __all__ = ["DeviceUart", "HostUart", "UartLink"]
 

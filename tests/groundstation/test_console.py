@@ -1,0 +1,358 @@
+"""corequad-gs console, headless (Textual's test pilot), against the fake relay and fake
+drones of conftest.py on 127.0.0.1 (an ephemeral port), plus its command parser and
+completion as pure functions."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import time
+from collections import Counter
+
+import pytest
+
+from groundstation import console
+from groundstation.console import CommandError, ConsoleApp, complete, parse_command
+from groundstation.log import read_log
+from protocol import fleet as fp
+from protocol.espnow import BROADCAST_MAC
+
+SIZE = (150, 40)
+
+
+@pytest.fixture
+def key_file(tmp_path):
+    path = tmp_path / "fleet.key"
+    path.write_text(fp.format_key_file(fp.generate_key(os.urandom(fp.FLEET_KEY_LEN))))
+    return path
+
+
+def make_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="corequad-gs console")
+    console.add_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def three_drones(fake_drone, key: fp.FleetKey) -> list:
+    drones = [fake_drone(1, key), fake_drone(2, key), fake_drone(3, key)]
+    drones[1].mode = 3  # HOLD: flying, 2 m up
+    drones[2].mode = 0  # DISARMED
+    return drones
+
+
+async def until(pilot, predicate, timeout: float = 3.0) -> bool:
+    """Let the app run (its timers step the ground station) until ``predicate()``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        await pilot.pause(0.02)
+    return bool(predicate())
+
+
+async def type_line(pilot, text: str, *, enter: bool = True) -> None:
+    """Type ``text`` key by key (slow: the pilot waits for idle after each key)."""
+    await pilot.press(*("space" if c == " " else c for c in text))
+    if enter:
+        await pilot.press("enter")
+
+
+async def enter_line(pilot, app: ConsoleApp, text: str) -> None:
+    """Put ``text`` in the command line at once and press enter."""
+    line = app.query_one(console.CommandLine)
+    line.value = text
+    line.cursor_position = len(text)
+    await pilot.press("enter")
+
+
+def errors(app: ConsoleApp) -> list[str]:
+    return [text for level, text in app.messages if level == "error"]
+
+
+def pane_text(app: ConsoleApp) -> str:
+    return "\n".join(strip.text for strip in app.query_one("#log").lines)
+
+
+def run(coro) -> None:
+    asyncio.run(coro)
+
+
+# -- the console against three fake drones ------------------------------------------------
+
+
+def test_table_takeoff_abort_key_and_fleet_log(tmp_path, key_file, fake_drone, fake_relay):
+    key = fp.parse_key_file(key_file.read_text())
+    drones = three_drones(fake_drone, key)
+    log_path = tmp_path / "fleet.jsonl"
+    with fake_relay(drones) as relay:
+        args = make_args("--port", relay.url, "--key", str(key_file), "--log", str(log_path))
+        session = console.open_session(args)
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=SIZE) as pilot:
+                assert await until(pilot, lambda: len(app.table_text()) == 3)
+                await pilot.pause(0.3)  # a table refresh with everyone's telemetry
+                table = app.table_text()
+                assert sorted(table) == [1, 2, 3]
+                assert [table[d]["mode"] for d in (1, 2, 3)] == ["ARMED", "HOLD", "DISARMED"]
+                assert [table[d]["altitude"] for d in (1, 2, 3)] == ["0.00", "2.00", "0.00"]
+                assert table[2]["position"] == "2.00 / -0.50 / -2.00"
+                assert table[1]["battery"] == "11.00 V 80%" and table[3]["gnss"] == "3D 12 sats"
+                assert "STALE" not in table[1]["heard"] and table[1]["health"] == "ok"
+                status = str(app.query_one("#status").render())
+                assert relay.url in status and "connected" in status and "3 drones" in status
+
+                await type_line(pilot, "takeoff all --alt 3")  # typed, key by key
+                assert await until(pilot, lambda: all(d.executed for d in drones))
+                assert all(d.executed == [fp.Command.takeoff(3000)] for d in drones)
+                assert await until(
+                    pilot, lambda: sum("TAKEOFF: ACCEPTED" in t for _, t in app.messages) == 3
+                )
+                results = [t for _, t in app.messages if "TAKEOFF: ACCEPTED" in t]
+                assert sorted(t.split()[1] for t in results) == ["1", "2", "3"]
+                assert await until(
+                    pilot, lambda: ("info", "TAKEOFF: accepted by drones 1, 2, 3") in app.messages
+                )
+                assert "drone 3 TAKEOFF: ACCEPTED" in pane_text(app)  # what the pane shows
+                await pilot.pause(0.3)
+                assert app.table_text()[1]["mode"] == "HOLD"  # the table follows telemetry
+
+                # a GOTO to a drone never heard waits for it; the abort key cancels it
+                await enter_line(pilot, app, "goto 9 10 0 -2")
+                assert ("warning", "drone 9 not heard yet: it waits for it") in app.messages
+                sent_before = len(relay.commands())
+                await pilot.press(console.ABORT_KEY)
+                assert await until(
+                    pilot, lambda: all(d.executed[-1] == fp.Command.abort() for d in drones)
+                )
+                mac, first = relay.commands()[sent_before]  # the first command after the key
+                assert mac == BROADCAST_MAC and first.payload == fp.Command.abort()
+                assert all(d.commands[-1][1].seq == first.seq for d in drones)  # one broadcast
+                assert ("warning", "cancelled pending GOTO to drone 9") in app.messages
+                assert not any(p.payload.command == fp.GOTO for _, p in relay.commands())
+                assert await until(
+                    pilot, lambda: sum("ABORT: ACCEPTED" in t for _, t in app.messages) == 3
+                )
+                assert errors(app) == [] and ("alert", "F1: ABORT all") in app.messages
+
+        run(scenario())
+        session.close(0)
+    records = read_log(log_path)
+    kinds = Counter(r["event"] for r in records)
+    assert records[0]["event"] == "session_start" and records[0]["cli"] == "console"
+    assert records[-1]["event"] == "session_end" and records[-1]["exit"] == 0
+    assert kinds["ack"] == 6 and kinds["command_result"] >= 6 and kinds["telemetry"] > 10
+    commands = [r for r in records if r["event"] == "command"]
+    assert [c["command"] for c in commands] == ["TAKEOFF", "GOTO", "ABORT"]
+    assert commands[0]["targets"] == [1, 2, 3] and commands[0]["args"] == {"altitude_mm": 3000}
+    assert commands[2]["broadcast"] is True
+    inputs = [r["text"] for r in records if r["event"] == "console_input"]
+    assert inputs == ["takeoff all --alt 3", "goto 9 10 0 -2"]
+    assert kinds["console_abort_key"] == 1 and kinds["console_cancel"] == 1
+    acks = [r for r in records if r["event"] == "ack"]
+    assert Counter(a["command"] for a in acks) == {"TAKEOFF": 3, "ABORT": 3}
+    assert all(a["result"] == "ACCEPTED" for a in acks)
+
+
+def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_drone, fake_relay):
+    key = fp.parse_key_file(key_file.read_text())
+    drones = three_drones(fake_drone, key)
+    log_path = tmp_path / "fleet.jsonl"
+    with fake_relay(drones) as relay:
+        args = make_args(
+            "--port", relay.url, "--key", str(key_file), "--log", str(log_path), "--stale", "0.5"
+        )  # fmt: skip
+        session = console.open_session(args)
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=SIZE) as pilot:
+                line = app.query_one(console.CommandLine)
+                assert app.focused is line
+                assert await until(pilot, lambda: len(app.table_text()) == 3)
+
+                # history: up recalls the last command, down comes back to the draft
+                await enter_line(pilot, app, "ping 2")
+                assert await until(pilot, lambda: drones[1].executed == [fp.Command.ping()])
+                await enter_line(pilot, app, "arm 1")
+                assert await until(pilot, lambda: drones[0].executed == [fp.Command.arm()])
+                assert line.value == ""
+                await type_line(pilot, "dis", enter=False)
+                await pilot.press("up")
+                assert line.value == "arm 1" and line.cursor_position == 5
+                await pilot.press("up")
+                assert line.value == "ping 2"
+                await pilot.press("down", "down")
+                assert line.value == "dis"
+
+                # completion: a command name, then a drone
+                await pilot.press("tab")
+                assert line.value == "disarm "
+                await pilot.press("tab")  # all, 1, 2, 3: shown in the pane
+                assert app.messages[-1] == ("hint", "  all  1  2  3")
+                await type_line(pilot, "a", enter=False)
+                await pilot.press("tab")
+                assert line.value == "disarm all "
+                await pilot.press("ctrl+u")  # Input: delete to the start
+                await type_line(pilot, "a", enter=False)
+                await pilot.press("tab")  # abort, arm: ambiguous
+                assert line.value == "a" and app.messages[-1] == ("hint", "  abort  arm")
+                await pilot.press("ctrl+u")
+
+                # a bad command is one clear error line, the console carries on
+                bad = {
+                    "takof 2": "unknown command 'takof'; did you mean 'takeoff'?",
+                    "fly 2": "unknown command 'fly'; type help",
+                    "takeoff x": "takeoff: bad drone id 'x'",
+                    "land 300": "land: bad drone id 300: a drone id is 1..254",
+                    "goto 1 ten 0 -2": "goto: bad number 'ten' for N (metres north)",
+                    "takeoff 2 --alt=-1": "takeoff: --alt must be above 0 m",
+                    "land": "land: which drones?",
+                    "mission 1 square": "mission: not supported by the fleet protocol",
+                }
+                for text in bad:
+                    await enter_line(pilot, app, text)
+                got = errors(app)
+                assert len(got) == len(bad)
+                for message, start in zip(got, bad.values(), strict=True):
+                    assert message.startswith(start), message
+                assert all("\n" not in m and "Traceback" not in m for m in got)
+                assert "not supported by the fleet protocol" in pane_text(app)
+
+                # status: one line per drone in the pane
+                await enter_line(pilot, app, "status")
+                assert any(
+                    t.startswith("drone 2: ARMED, alt 0.00 m, NED 2.00 / -0.50 / 0.00")
+                    for _, t in app.messages
+                )
+
+                # drone 3 stops sending: the table shows it stale, the others not
+                relay.drones = drones[:2]
+                assert await until(pilot, lambda: "STALE" in app.table_text()[3]["heard"], 3.0)
+                table = app.table_text()
+                assert "STALE" not in table[1]["heard"] and "STALE" not in table[2]["heard"]
+                assert table[3]["mode"] == "DISARMED"  # its last known state stays
+                assert any("drone 3 not heard for" in t for _, t in app.messages)
+                await enter_line(pilot, app, "status 3")
+                assert app.messages[-1][0] == "warning" and "(STALE)" in app.messages[-1][1]
+                relay.drones = drones
+                assert await until(pilot, lambda: "STALE" not in app.table_text()[3]["heard"])
+                assert ("info", "drone 3 heard again") in app.messages
+
+                await enter_line(pilot, app, "quit")
+                await pilot.pause(0.05)
+            assert app.return_code == 0
+
+        run(scenario())
+        session.close(0)
+    records = read_log(log_path)
+    bad_logged = [r for r in records if r["event"] == "console_error"]
+    assert [r["text"] for r in bad_logged][-1] == "mission 1 square"
+    assert len(bad_logged) == 8
+
+
+# -- starting ---------------------------------------------------------------------------------
+
+
+def test_running_without_a_key_is_refused(tmp_path, capsys):
+    args = make_args("--port", "socket://127.0.0.1:9", "--log", str(tmp_path / "l.jsonl"))
+    assert console.run_from_args(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a fleet key is required" in err[0] and "--insecure" in err[0]
+    assert not (tmp_path / "l.jsonl").exists()  # refused before anything was opened
+    with pytest.raises(SystemExit):
+        make_args("--key", "k", "--insecure")  # argparse: they exclude each other
+    capsys.readouterr()
+
+
+def test_a_port_that_cannot_be_opened_is_one_line_and_exit_1(
+    tmp_path, key_file, capsys, fake_relay
+):
+    with fake_relay([]) as relay:
+        url = relay.url
+    log = tmp_path / "l.jsonl"
+    args = make_args("--port", url, "--key", str(key_file), "--log", str(log))
+    assert console.run_from_args(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("corequad-gs: error: cannot open socket://")
+    kinds = [r["event"] for r in read_log(log)]
+    assert kinds[0] == "session_start" and kinds[-1] == "session_end"
+    assert "link_connected" not in kinds
+
+
+def test_insecure_console_says_so(tmp_path, monkeypatch, fake_drone, fake_relay):
+    monkeypatch.chdir(tmp_path)
+    with fake_relay([fake_drone(1, fp.FleetKey.insecure())]) as relay:
+        session = console.open_session(make_args("--port", relay.url, "--insecure"))
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=SIZE) as pilot:
+                assert await until(pilot, lambda: 1 in app.table_text())
+                assert any("INSECURE" in t for level, t in app.messages if level == "warning")
+                assert "INSECURE KEY" in str(app.query_one("#status").render())
+
+        run(scenario())
+        session.close(0)
+    assert read_log(tmp_path / "corequad-fleet.jsonl")[0]["insecure"] is True
+
+
+# -- the parser and completion ------------------------------------------------------------------
+
+
+def test_parse_command():
+    takeoff = parse_command("takeoff 2 --alt 3")
+    assert takeoff.fleet_command == fp.Command.takeoff(3000) and takeoff.drones == (2,)
+    assert parse_command("TAKEOFF all").fleet_command == fp.Command.takeoff(
+        round(console.DEFAULT_TAKEOFF_ALT_M * 1000)
+    )
+    assert parse_command("land all").drones == "all"
+    assert parse_command("abort").drones == "all"  # the emergency needs no target
+    assert parse_command("abort 1,3,1").drones == (1, 3)
+    goto = parse_command("goto 1 10 0 -2")
+    assert goto.fleet_command == fp.Command.goto(10_000, 0, -2_000) and goto.drones == (1,)
+    goto = parse_command("goto 1 1.5 -2 -3 --yaw -90 --speed=2.5")
+    assert goto.fleet_command == fp.Command.goto(1500, -2000, -3000, -9000, 2500)
+    assert parse_command("arm 1").fleet_command == fp.Command.arm()
+    assert parse_command("disarm all").fleet_command == fp.Command.disarm()
+    status = parse_command("status")
+    assert status.name == "status" and status.fleet_command is None and status.drones is None
+    assert parse_command("status 2").drones == (2,)
+    assert parse_command("exit").name == "quit" and parse_command("   ") is None
+    for line, message in [
+        ("goto 1 10 0", "goto: missing D"),
+        ("goto 1 10 0 -2 5", "goto: unexpected argument '5'"),
+        ("goto 1 1 1 1 --yaw 200", "goto: --yaw must be -180..180 degrees, got 200"),
+        ("goto 1 1 1 1 --speed 0", "goto: --speed must be above 0"),
+        ("goto 1 nan 0 0", "goto: bad number 'nan'"),
+        ("goto 1 3e6 0 0", "goto: north_mm"),  # beyond what the packet carries
+        ("takeoff 1 --alt", "takeoff: --alt needs a value"),
+        ("takeoff 1 --speed 3", "takeoff: unknown option '--speed' (takes --alt)"),
+        ("land 1 --alt 3", "land: unknown option '--alt' (takes no options)"),
+        ("arm 0", "arm: bad drone id 0"),
+        ("arm 1,,2", "arm: bad drone id ''"),
+        ("clear now", "clear: unexpected argument 'now'"),
+        ("mission all square", "mission: not supported by the fleet protocol"),
+    ]:
+        with pytest.raises(CommandError) as info:
+            parse_command(line)
+        assert str(info.value).startswith(message), (line, str(info.value))
+
+
+def test_complete():
+    assert complete("tak") == ("takeoff ", ["takeoff"])
+    assert complete("") == ("", list(console.COMMAND_NAMES))
+    assert complete("d") == ("disarm ", ["disarm"])
+    assert complete("a") == ("a", ["abort", "arm"])
+    assert complete("takeoff ", [3, 1]) == ("takeoff ", ["all", "1", "3"])
+    assert complete("takeoff a", [1]) == ("takeoff all ", ["all"])
+    assert complete("land 1", [1, 12]) == ("land 1", ["1", "12"])
+    assert complete("takeoff 2 --", [2]) == ("takeoff 2 --alt ", ["--alt"])
+    assert complete("goto 1 --s") == ("goto 1 --speed ", ["--speed"])
+    assert complete("goto 1 2 ") == ("goto 1 2 ", [])  # numbers: nothing to offer
+    assert complete("fly ") == ("fly ", [])
+    assert complete("clear ") == ("clear ", [])
+    assert len(console.help_lines()) == len(console.COMMAND_NAMES) + 1
+    assert console.help_lines("goto")[0].startswith("goto DRONES N E D")

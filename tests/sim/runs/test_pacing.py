@@ -1,0 +1,60 @@
+"""The real-time pacer on a scripted clock: absolute deadlines (no drift after a late tick),
+sleep then spin, lateness and missed ticks counted."""
+
+import pytest
+
+from sim_bridge.runs.pacing import Pacer
+
+
+class FakeTime:
+    """A clock that moves by the work done, the sleeps (which overshoot by ``oversleep``) and
+    a little per spin poll."""
+
+    def __init__(self, oversleep_ns=200_000, poll_ns=1_000):
+        self.t = 10**9
+        self.oversleep = oversleep_ns
+        self.poll = poll_ns
+        self.sleeps = []
+
+    def clock(self):
+        self.t += self.poll
+        return self.t
+
+    def sleep(self, s):
+        self.sleeps.append(s)
+        self.t += round(s * 1e9) + self.oversleep
+
+    def work(self, us):
+        self.t += us * 1000
+
+
+def test_ticks_keep_their_absolute_schedule_after_a_late_one():
+    ft = FakeTime()
+    pacer = Pacer(1000, spin_us=500, clock_ns=ft.clock, sleep=ft.sleep)
+    starts = []
+    for k in range(1000):
+        pacer.wait(k)
+        starts.append(ft.t)
+        ft.work(3500 if k == 100 else 200)  # one tick overruns by 2.5 periods
+    r = pacer.report()
+    assert r.ticks == 1000 and r.missed == 2  # ticks 101 and 102 started a period or more late
+    assert r.max_us == pytest.approx(2500, abs=10)  # tick 101: 3.5 ms of work in a 1 ms slot
+    # no drift: tick 999 starts 999 periods after tick 0, within the spin poll
+    assert starts[-1] - starts[0] == pytest.approx(999 * 1_000_000, abs=2_000)
+    assert r.p50_us < 2 and r.p99_us < 2000
+
+
+def test_sleep_stops_short_of_the_deadline_and_spins_the_rest():
+    ft = FakeTime(oversleep_ns=300_000)
+    pacer = Pacer(1000, spin_us=500, clock_ns=ft.clock, sleep=ft.sleep)
+    for k in range(100):
+        pacer.wait(k)
+        ft.work(100)
+    # each sleep ends 500 µs early; the 300 µs oversleep lands inside the spin window
+    assert all(s == pytest.approx(0.0004, abs=1e-5) for s in ft.sleeps[1:])
+    assert pacer.report().max_us < 2 and pacer.report().missed == 0
+
+
+def test_bad_periods_are_refused():
+    with pytest.raises(ValueError, match="period"):
+        Pacer(0)

@@ -1,0 +1,149 @@
+"""The SIL runner: scenarios flown end to end, the sensor models, the inline flight
+controller, determinism, the command line."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_ref import fixed as fx
+from firmware_ref.firmware import FcCommand, Sensors
+from firmware_ref.params import Params
+from sim_bridge.devices.sensor_models import NoisySensors, TruthSensors
+from sim_bridge.fc.inline import InlineFlightController
+from sim_bridge.runs.sil import SERIES, SilConfig, run
+from sim_bridge.world.environment import World
+
+F = fx.to_float
+
+
+@pytest.fixture(scope="module")
+def hover_noisy():
+    return run(SilConfig(scenario="hover", sensors="noisy", seed=3))
+
+
+def test_hover_takes_off_from_the_ground_and_holds(hover_noisy):
+    r = hover_noisy
+    s = r.series
+    assert s["z"][0] > -0.06  # resting on the gear (CoG 5 cm up)
+    assert r.metrics["altitude_error_rms_m"] < 0.08
+    assert r.metrics["altitude_error_max_m"] < 0.2
+    late = s["t"] > 10
+    assert np.max(np.hypot(s["x"][late], s["y"][late])) < 0.3
+    assert [name for _, name in r.mode_changes][:4] == ["DISARMED", "ARMED", "TAKEOFF", "HOLD"]
+    assert set(s) == set(SERIES) and len(s["t"]) == 3000  # 30 s at 100 Hz
+
+
+def test_same_seed_same_flight(hover_noisy):
+    again = run(SilConfig(scenario="hover", sensors="noisy", seed=3))
+    for name in SERIES:
+        assert np.array_equal(again.series[name], hover_noisy.series[name])
+    other = run(SilConfig(scenario="hover", sensors="noisy", seed=4, duration_s=5))
+    assert not np.array_equal(other.series["x"], hover_noisy.series["x"][:500])
+
+
+def test_square_follows_the_thesis_path():
+    r = run(SilConfig(scenario="square", sensors="noisy", seed=1))
+    m = r.metrics
+    assert m["mission_complete"]
+    assert m["tracking_error_m"] < 0.3  # distance to the path (thesis: 0.2314 m)
+    assert m["setpoint_error_m"] > m["tracking_error_m"]  # the lag behind the setpoint
+    s = r.series
+    corner = (np.abs(s["x"] - 10) < 0.5) & (np.abs(s["y"] - 10) < 0.5)
+    assert s["z"][corner].max() > -2.3 and s["z"][corner].min() < -3.7  # the climb at (10, 10)
+
+
+def test_a_run_cut_short_before_the_mission_settles_reports_no_tracking_error():
+    for seconds in (5, 20):  # before the mission starts; after it starts, before it settles
+        m = run(SilConfig(scenario="square", sensors="truth", seed=1, duration_s=seconds)).metrics
+        assert m["tracking_error_m"] is None and m["mission_complete"] is False
+        assert m["sim_time_s"] == pytest.approx(seconds)
+
+
+def test_wall_impact_metrics():
+    r = run(SilConfig(scenario="wall", sensors="noisy", seed=1, speed=2.0))
+    m = r.metrics
+    # contact begins when the bumper (0.04 m) of the front motors (0.08 m ahead) touches
+    # X = 10; the approach pitch tilts the arms a little
+    reach = 0.08 * math.cos(math.radians(m["approach_pitch_deg"])) + 0.04
+    assert m["contact_start_x_m"] == pytest.approx(10 - reach, abs=0.01)
+    assert m["impact_speed_mps"] == pytest.approx(2.0, rel=0.25)
+    assert 0.05 < m["cor"] < 0.95 and 0 < m["impact_duration_s"] < 0.5
+    assert m["peak_contact_force_n"] > 5 and m["control_kept"] is True
+    c = r.contacts[0]
+    assert c.v_in[0] > 0 > c.v_out[0]  # into the wall, then away from it
+
+
+def test_freefall_matches_the_analytic_fall_through_drag():
+    m = run(SilConfig(scenario="freefall", sensors="truth")).metrics
+    assert m["impact_speed_mps"] == pytest.approx(m["analytic_impact_speed_mps"], rel=0.01)
+    assert m["impact_speed_mps"] < m["no_drag_impact_speed_mps"]
+
+
+def test_truth_sensors_are_exact_and_noisy_ones_have_table_4_1_noise_and_delay():
+    world = World()
+    truth = (
+        (1.0, 2.0, -3.0),
+        (0.5, 0.0, 0.0),
+        (0.0, 0.0, 0.0),
+        (0.01, 0.0, 0.0),
+        (0.0, 0.0, -9.81),
+    )
+    out = Sensors(fx.from_float(9.81))
+    exact = TruthSensors(world)
+    exact.update(truth, out)
+    assert (F(out.gnss_n), F(out.baro_z), F(out.p)) == pytest.approx((1.0, -3.0, 0.01), abs=1e-4)
+    noisy = NoisySensors(world, seed=1)
+    gyro = []
+    first_step = None
+    for k in range(20_000):
+        rate = 0.0 if k < 10_000 else 1.0  # a step in the true roll rate at tick 10000
+        noisy.update(((0, 0, 0), (0, 0, 0), (0, 0, 0), (rate, 0, 0), (0, 0, -9.81)), out)
+        if k < 10_000:
+            gyro.append(F(out.p))
+        elif first_step is None and F(out.p) > 0.5:
+            first_step = k - 10_000
+    assert np.std(gyro) == pytest.approx(2.5e-3 / 2, rel=0.05)  # amplitude = 2σ
+    assert first_step == NoisySensors.GYRO_DELAY_MS  # 3 ms at 1 kHz
+
+
+def test_inline_fc_is_silent_when_disarmed_and_mixes_when_armed():
+    fc = InlineFlightController(Params())
+    cmd = FcCommand()
+    assert fc.update(cmd, (0, 0, 0), (0, 0, 0)) == (0.0, 0.0, 0.0, 0.0)
+    cmd.armed, cmd.throttle = 1, fx.from_float(0.3)
+    cmd.roll = fx.from_float(0.1)  # roll right wanted: the left motors (1, 4) speed up
+    for _ in range(20):
+        m = fc.update(cmd, (0, 0, 0), (0, 0, 0))
+    assert m[0] > 0.3 and m[3] > 0.3 and m[1] < 0.3 and m[2] < 0.3
+
+
+def test_unknown_parameter_and_bad_scenario_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown parameter 'nope'"):
+        run(SilConfig(scenario="hover", overrides={"nope": 1}))
+    with pytest.raises(ValueError, match="unknown scenario"):
+        run(SilConfig(scenario="loop"))
+    with pytest.raises(ValueError, match="outside"):
+        run(SilConfig(scenario="hover", overrides={"alt_pid.kp": -1}))
+
+
+def test_cli_json_and_files(tmp_path):
+    script = Path(sys.executable).parent / "corequad-sim"
+    out = subprocess.run(
+        [script, "sil", "hover", "--duration", "13", "--json", "--out", str(tmp_path / "run"),
+         "--plot", str(tmp_path / "hover.png"), "--set", "cmd.takeoff_alt=1.5"],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    record = json.loads(out)
+    assert record["scenario"] == "hover" and record["seed"] == 0
+    for key in ("altitude_error_rms_m", "sim_time_s", "wall_time_s", "realtime_factor"):
+        assert key in record["metrics"]
+    assert (tmp_path / "hover.png").stat().st_size > 10_000
+    header = (tmp_path / "run" / "series.csv").read_text().splitlines()[0]
+    assert header.split(",") == list(SERIES)
+    bad = subprocess.run([script, "sil", "hover", "--set", "x"], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
