@@ -22,7 +22,12 @@ stateless checks. :class:`RadioEndpoint` is the state around them:
   which drives the commander's LINK_LOSS failsafe. A COMMAND outside
   ``fleet.FRESH_ECHO_EXEMPT`` with an echo that is not fresh is refused STALE_COMMAND (its
   reason counted too); any other goes to the commander. Every authentic, new command gets
-  exactly one ACK.
+  exactly one ACK. A command is executed once: its identity is the ``seq`` of its first
+  attempt (``original_seq`` of a retransmission, else its own ``seq``), and the answers of
+  the last ``ANSWERED_MEMORY`` commands are kept, so a retransmission of one of them (its
+  first attempt arrived, the ACK was lost) is not executed again but answered with the
+  first answer (counted ``STAT_REPEATED``). A STALE_COMMAND refusal is not kept: nothing
+  was executed, and the retransmission with a fresh echo is.
 - **Send**: TELEMETRY at ``fleet.telemetry_hz`` and HEARTBEAT at ``fleet.heartbeat_hz``,
   unicast to the ground station's MAC once it is known, broadcast before (so the ground
   station can discover the drone); echo = the highest ground-station ``seq`` accepted.
@@ -84,6 +89,7 @@ from protocol import fleet
 from protocol.espnow import BROADCAST_MAC
 
 __all__ = [
+    "ANSWERED_MEMORY",
     "EPOCH_NVS_KEY",
     "FIRMWARE_VERSION",
     "GROUND_HEARTBEAT_HZ",
@@ -98,6 +104,7 @@ __all__ = [
     "STAT_HEARTBEAT_SENT",
     "STAT_IGNORED",
     "STAT_PEER_ERROR",
+    "STAT_REPEATED",
     "STAT_TELEMETRY_SENT",
     "STAT_TX_ERROR",
     "STAT_TX_FAIL",
@@ -112,6 +119,9 @@ FIRMWARE_VERSION = (0, 1, 0)  # HEARTBEAT fw_major/minor/patch (the project's ve
 GROUND_HEARTBEAT_HZ = 1  # the ground station's HEARTBEAT rate (§4.5, §7.2)
 LINK_QUALITY_WINDOW_US = 5_000_000  # TELEMETRY/HEARTBEAT link_quality: "over the last 5 s"
 REPLAY_WINDOW = 64  # fleet.ReplayWindow size (§6.3)
+# Commands whose answers are kept for their retransmissions: the ground station retries one
+# command for seconds (§7.2), a few at a time (one per command in flight), so 16 is plenty
+ANSWERED_MEMORY = 16
 
 _GS = fleet.GROUND_STATION_ID
 _U32 = 0xFFFFFFFF
@@ -133,6 +143,7 @@ STAT_UNFRESH = "unfresh"  # of those, the ones without (not link evidence; not a
 STAT_IGNORED = "ignored"  # authentic ground packets a drone does not act on (ACK, TELEMETRY)
 STAT_BAD_FRAME = "bad_frame"  # a HAL frame whose source MAC is not a 6-byte unicast MAC
 STAT_COMMANDS = "commands"  # commands answered (= ACKs made)
+STAT_REPEATED = "repeated"  # of those, retransmissions answered from memory, not executed
 STAT_TELEMETRY_SENT = "telemetry_sent"
 STAT_HEARTBEAT_SENT = "heartbeat_sent"
 STAT_ACK_SENT = "ack_sent"
@@ -184,6 +195,8 @@ class RadioEndpoint:
         self.epoch = self._next_epoch()
         self.sequence = fleet.SequenceCounter(self.epoch)
         self.window = fleet.ReplayWindow(REPLAY_WINDOW)
+        # command identity -> (code and arguments, ACK result, detail) of the first answer
+        self._answered: dict[int, tuple[bytes, int, int]] = {}
         self.stats: Counter[str] = Counter({reason: 0 for reason in fleet.REJECT_REASONS})
         self.ground_mac: bytes | None = None
         self._ground_peer: bytes | None = None  # ground_mac once it is an ESP-NOW peer
@@ -332,15 +345,28 @@ class RadioEndpoint:
         ptype = p.type
         if ptype == fleet.COMMAND:
             cmd = p.payload
-            if fresh is not None and cmd.command not in fleet.FRESH_ECHO_EXEMPT:
+            identity = cmd.original_seq or p.seq
+            first = self._answered.get(identity)
+            if first is not None and first[0] == bytes((cmd.command,)) + cmd.args:
+                self.stats[STAT_REPEATED] += 1
+                self._ack(p, first[1], first[2])  # the first answer, to this attempt
+            elif fresh is not None and cmd.command not in fleet.FRESH_ECHO_EXEMPT:
                 self.stats[fresh] += 1
                 self._ack(p, fleet.STALE_COMMAND, fleet.STALE_DETAIL[fresh])
             else:
-                self._ack(p, *self._execute(cmd, fw.commander))
+                result, detail = self._execute(cmd, fw.commander)
+                self._remember(identity, cmd, result, detail)
+                self._ack(p, result, detail)
         elif ptype == fleet.HEARTBEAT:
             self._heard_heartbeat(0 if p.dst == self.drone_id else 1, now)
         else:
             self.stats[STAT_IGNORED] += 1
+
+    def _remember(self, identity: int, cmd: fleet.Command, result: int, detail: int) -> None:
+        answered = self._answered
+        answered[identity] = (bytes((cmd.command,)) + cmd.args, result, detail)
+        if len(answered) > ANSWERED_MEMORY:
+            del answered[next(iter(answered))]  # the oldest (dicts keep insertion order)
 
     def _learn_ground(self, mac: bytes) -> None:
         """Replies go to the MAC of the latest accepted ground packet (§5)."""

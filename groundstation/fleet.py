@@ -528,11 +528,13 @@ class DroneResult:
 class _Target:
     """Tracker state of one drone within one command."""
 
-    __slots__ = ("last_immediate", "last_seq", "next_at", "result", "retry_now", "stale", "step")
+    __slots__ = ("first_seq", "last_immediate", "last_seq", "next_at", "result", "retry_now",
+                 "stale", "step")  # fmt: skip
 
     def __init__(self, drone: int, next_at: float) -> None:
         self.result = DroneResult(drone)
         self.next_at = next_at
+        self.first_seq = 0  # the seq of the first attempt the drone may have heard
         self.last_seq = 0
         self.step = 0  # scheduled attempts so far: the back-off position
         self.retry_now = False  # the next attempt is an immediate retry (after a TX failure)
@@ -905,6 +907,7 @@ class Fleet:
                 target = _Target(drone, now)
                 if handle.broadcast_seq is not None:
                     target.result.attempts = target.step = 1  # it may have heard the broadcast
+                    target.first_seq = handle.broadcast_seq
                 handle._targets[drone] = target
                 adopted = target
         return adopted
@@ -933,6 +936,7 @@ class Fleet:
         if target is None and dst is None and handle.all_drones and not handle._closed:
             target = _Target(drone, now)
             target.result.attempts = target.step = 1
+            target.first_seq = handle.broadcast_seq or 0
             handle._targets[drone] = target
         if target is None or target.result.final:
             self._emit("late_ack", drone, "debug", data=data, now=now)
@@ -1208,6 +1212,7 @@ class Fleet:
                     if not target.result.final:
                         target.result.attempts += 1
                         target.step += 1
+                        target.first_seq = target.first_seq or seq
                         target.last_seq = seq
                         target.next_at = now + handle.retry.wait_after(target.step)
             for drone, target in sorted(handle._targets.items()):
@@ -1223,10 +1228,13 @@ class Fleet:
                     continue
                 if self.echo(drone) == 0 and cmd.command not in fp.FRESH_ECHO_EXEMPT:
                     continue  # needs a fresh echo: wait until the drone is heard
-                frame, seq = self._packet(cmd, drone, now)
+                # a retransmission names the first attempt: the drone executes it once (§7.1)
+                attempt = cmd.retry_of(target.first_seq) if target.first_seq else cmd
+                frame, seq = self._packet(attempt, drone, now)
                 self._sent[seq] = (handle, drone, now)
                 out.append(frame)
                 result.attempts += 1
+                target.first_seq = target.first_seq or seq
                 target.last_seq = seq
                 immediate = target.retry_now
                 target.retry_now = False

@@ -123,7 +123,7 @@ __all__ = [
 # -- constants -------------------------------------------------------------------------------
 
 FLEET_MAGIC = b"CQ"
-FLEET_VERSION = 1
+FLEET_VERSION = 2  # 2: COMMAND carries original_seq (a retransmission names its first attempt)
 HEADER_LEN = 26
 TAG_LEN = 16
 FLEET_KEY_LEN = 32
@@ -618,6 +618,7 @@ _COMMAND_ARGS: dict[int, tuple[_Field, ...]] = {
     DISARM: (),
     PING: (),
 }
+_COMMAND_HEAD = struct.Struct("<BQ")  # command code, original_seq
 _COMMAND_STRUCTS = {
     c: struct.Struct("<" + "".join(f[1] for f in spec)) for c, spec in _COMMAND_ARGS.items()
 }
@@ -630,15 +631,30 @@ class Command:
     or come from the constructors (``Command.takeoff(5000)``, ``Command.goto(n, e, d)`` with
     GOTO's defaults: keep the heading, the drone's own speed); a code this version does not
     define carries opaque ``args`` bytes, so a drone can decode it and answer UNSUPPORTED.
+
+    ``original_seq``: 0 on a command's first attempt; on a retransmission (a new packet, with
+    its own ``seq``) the ``seq`` of that first attempt, so the drone executes the command
+    once and answers every attempt with the first answer (§4.2, §7.1). :meth:`retry_of`
+    makes such a retransmission. Two commands are equal when code and arguments are: a
+    retransmission equals its first attempt.
     """
 
-    __slots__ = ("args", "command", "params")
+    __slots__ = ("args", "command", "original_seq", "params")
     TYPE = COMMAND
 
-    def __init__(self, command: int, args: bytes | None = None, **params: int) -> None:
+    def __init__(
+        self, command: int, args: bytes | None = None, *, original_seq: int = 0, **params: int
+    ) -> None:
         if isinstance(command, bool) or not isinstance(command, int) or not 1 <= command <= 255:
             raise ValueError(f"command: must be 1..255, got {command!r}")
+        if (
+            isinstance(original_seq, bool)
+            or not isinstance(original_seq, int)
+            or not (original_seq == 0 or _MIN_SEQ <= original_seq <= _U64)
+        ):
+            raise ValueError(f"original_seq: 0 or a sequence number, got {original_seq!r}")
         self.command = command
+        self.original_seq = original_seq
         spec = _COMMAND_ARGS.get(command)
         if spec is None:
             if params:
@@ -707,6 +723,15 @@ class Command:
     def ping(cls) -> Command:
         return cls(PING)
 
+    def retry_of(self, original_seq: int) -> Command:
+        """This command as a retransmission of the attempt sent with ``original_seq``."""
+        retry = object.__new__(Command)
+        retry.command, retry.args, retry.params = self.command, self.args, self.params
+        if not _MIN_SEQ <= original_seq <= _U64 or isinstance(original_seq, bool):
+            raise ValueError(f"original_seq: a sequence number, got {original_seq!r}")
+        retry.original_seq = original_seq
+        return retry
+
     @property
     def name(self) -> str:
         return TYPE_NAMES[COMMAND]
@@ -722,9 +747,12 @@ class Command:
 
     @property
     def fields(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"command": self.command}
+        if self.original_seq:
+            out["original_seq"] = self.original_seq
         if self.defined:
-            return {"command": self.command, **self.params}
-        return {"command": self.command, "args": self.args}
+            return {**out, **self.params}
+        return {**out, "args": self.args}
 
     def __getattr__(self, item: str) -> int:
         # Only called when normal lookup fails: expose the arguments as attributes.
@@ -734,20 +762,23 @@ class Command:
             raise AttributeError(item) from None
 
     def to_bytes(self) -> bytes:
-        return bytes((self.command,)) + self.args
+        return _COMMAND_HEAD.pack(self.command, self.original_seq) + self.args
 
     @classmethod
     def from_bytes(cls, data: bytes) -> Command:
-        if not data:
-            raise FleetFormatError(MALFORMED, "COMMAND payload is empty")
-        command, args = data[0], data[1:]
+        if len(data) < _COMMAND_HEAD.size:
+            raise FleetFormatError(MALFORMED, f"COMMAND payload of {len(data)} bytes")
+        command, original_seq = _COMMAND_HEAD.unpack_from(data)
+        args = data[_COMMAND_HEAD.size :]
         if command == 0:
             raise FleetFormatError(MALFORMED, "command code 0")
+        if original_seq != 0 and original_seq < _MIN_SEQ:
+            raise FleetFormatError(MALFORMED, f"original_seq {original_seq} has no epoch")
         packer = _COMMAND_STRUCTS.get(command)
         if packer is None:
             if len(args) > MAX_COMMAND_ARGS:
                 raise FleetFormatError(MALFORMED, f"{len(args)} argument bytes")
-            return cls(command, args)
+            return cls(command, args, original_seq=original_seq)
         if len(args) != packer.size:
             raise FleetFormatError(
                 MALFORMED,
@@ -755,7 +786,8 @@ class Command:
             )
         names = (f[0] for f in _COMMAND_ARGS[command])
         try:
-            return cls(command, **dict(zip(names, packer.unpack(args), strict=True)))
+            values = dict(zip(names, packer.unpack(args), strict=True))
+            return cls(command, original_seq=original_seq, **values)
         except ValueError as exc:
             raise FleetFormatError(MALFORMED, str(exc)) from None
 
@@ -768,6 +800,8 @@ class Command:
         inner = ", ".join(f"{k}={v}" for k, v in self.params.items())
         if not self.defined:
             inner = f"args={self.args.hex()}"
+        if self.original_seq:
+            inner += f"{', ' if inner else ''}original_seq={self.original_seq}"
         return f"Command({self.command_name}{', ' if inner else ''}{inner})"
 
 
@@ -780,7 +814,7 @@ _PAYLOAD_CLASSES: dict[int, Any] = {
 }
 # (shortest, longest) payload of each type
 PAYLOAD_LENGTHS = {
-    COMMAND: (1, 1 + MAX_COMMAND_ARGS),
+    COMMAND: (_COMMAND_HEAD.size, _COMMAND_HEAD.size + MAX_COMMAND_ARGS),
     ACK: (Ack._STRUCT.size,) * 2,
     TELEMETRY: (Telemetry._STRUCT.size,) * 2,
     HEARTBEAT: (Heartbeat._STRUCT.size,) * 2,
@@ -903,6 +937,10 @@ def encode_packet(
     if type(payload) not in _PAYLOAD_CLASSES.values():
         raise ValueError(f"payload: expected Command/Ack/Telemetry/Heartbeat, got {payload!r}")
     _check_header(src, dst, seq, echo)
+    if payload.TYPE == COMMAND and payload.original_seq:
+        o = payload.original_seq
+        if o >= seq or o >> 32 != seq >> 32:
+            raise ValueError(f"original_seq: {o} is not an earlier seq of this epoch (seq {seq})")
     body = (
         _HEADER.pack(FLEET_MAGIC, FLEET_VERSION, payload.TYPE, key.fleet_id, src, dst, seq, echo)
         + payload.to_bytes()
@@ -965,6 +1003,12 @@ def _parse(data: Any, key: FleetKey | None) -> FleetPacket:
     except ValueError as exc:
         raise FleetFormatError(MALFORMED, str(exc)) from None
     payload = _PAYLOAD_CLASSES[ptype].from_bytes(body[HEADER_LEN:])
+    if ptype == COMMAND and payload.original_seq:
+        o = payload.original_seq
+        if o >= seq or o >> 32 != seq >> 32:
+            raise FleetFormatError(
+                MALFORMED, f"original_seq {o} is not an earlier seq of this epoch (seq {seq})"
+            )
     return FleetPacket(fleet_id, src, dst, seq, echo, payload, raw=data)
 
 

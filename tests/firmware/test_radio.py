@@ -577,6 +577,75 @@ def test_commands_that_need_a_fresh_echo_are_refused_stale_and_a_retry_works():
     assert rig.command(Command.arm()).result == fleet.ACCEPTED and rig.mode is Mode.ARMED
 
 
+def test_a_retransmission_is_answered_with_the_first_answer_and_not_executed_again():
+    """The ACK of TAKEOFF is lost; the ground station retransmits (a new packet naming the
+    first): the drone does not take off twice nor answer ALREADY_IN_MODE, but repeats its
+    first answer, to the new packet's seq. A broadcast's unicast retries are the same."""
+    rig = Rig()
+    rig.run(300)
+    arm = rig.command(Command.arm())
+    assert arm.result == fleet.ACCEPTED
+    first = rig.gs.packet(Command.takeoff(1000))
+    first_seq = decode_unverified(first).seq
+    rig.downlink = False  # the drone's ACK is lost
+    rig.transmit(first)
+    rig.run(1)
+    rig.downlink = True
+    assert rig.mode is Mode.TAKEOFF and rig.ep.stats[rd.STAT_REPEATED] == 0
+    for _ in range(3):
+        retry = rig.command(Command.takeoff(1000).retry_of(first_seq))
+        assert (retry.command, retry.result, retry.detail) == (fleet.TAKEOFF, fleet.ACCEPTED, 0)
+    assert rig.ep.stats[rd.STAT_REPEATED] == 3
+    # a new TAKEOFF (its own first attempt) is a new command: executed, and already flying
+    assert rig.command(Command.takeoff(1000)).result == fleet.ALREADY_IN_MODE
+    # ABORT broadcast, then the unicast retries of the tracker: one abort
+    abort = rig.gs.packet(Command.abort(), dst=BROADCAST_ID)
+    rig.transmit(abort)
+    rig.run(1)
+    assert rig.mode is Mode.ABORT
+    retry = rig.command(Command.abort().retry_of(decode_unverified(abort).seq))
+    assert retry.result == fleet.ACCEPTED and rig.ep.stats[rd.STAT_REPEATED] == 4
+
+
+def test_a_retransmission_whose_first_attempt_was_lost_is_executed_once():
+    rig = Rig(plant=False)
+    rig.run(300)
+    lost_seq = decode_unverified(rig.gs.packet(Command.arm())).seq  # never delivered
+    assert rig.command(Command.arm().retry_of(lost_seq)).result == fleet.ACCEPTED
+    assert rig.command(Command.arm().retry_of(lost_seq)).result == fleet.ACCEPTED
+    assert rig.mode is Mode.ARMED and rig.ep.stats[rd.STAT_REPEATED] == 1
+
+
+def test_a_stale_refusal_is_not_remembered_and_another_command_is_not_a_repeat():
+    rig = Rig(plant=False)
+    rig.run(300)
+    first = rig.gs.packet(Command.arm(), echo=0)  # not fresh: refused, nothing executed
+    rig.transmit(first)
+    rig.run(1)
+    first_seq = decode_unverified(first).seq
+    assert rig.gs.acks[first_seq].result == fleet.STALE_COMMAND
+    assert rig.command(Command.arm().retry_of(first_seq)).result == fleet.ACCEPTED
+    # a different command naming that attempt (a ground station bug) is not taken as it
+    assert rig.command(Command.disarm().retry_of(first_seq)).result == fleet.ACCEPTED
+    assert rig.mode is Mode.DISARMED and rig.ep.stats[rd.STAT_REPEATED] == 0
+
+
+def test_the_drone_remembers_the_answers_of_the_last_16_commands():
+    rig = Rig(plant=False)
+    rig.run(300)
+    seqs = []
+    for _ in range(rd.ANSWERED_MEMORY + 1):
+        data = rig.gs.packet(Command.ping())
+        rig.transmit(data)
+        rig.run(1)
+        seqs.append(decode_unverified(data).seq)
+    for seq in seqs[1:]:
+        assert rig.command(Command.ping().retry_of(seq)).result == fleet.ACCEPTED
+    assert rig.ep.stats[rd.STAT_REPEATED] == rd.ANSWERED_MEMORY
+    rig.command(Command.ping().retry_of(seqs[0]))  # forgotten: executed (PING: harmlessly)
+    assert rig.ep.stats[rd.STAT_REPEATED] == rd.ANSWERED_MEMORY
+
+
 def test_addressing_other_drones_reflections_and_ground_telemetry():
     rig = Rig(plant=False)
     rig.run(300)
@@ -1043,7 +1112,8 @@ def _counted(stats: Counter) -> int:
 
 
 def _junk_header(rnd_bytes: bytes, ptype: int) -> bytes:
-    return b"CQ\x01" + bytes((ptype,)) + KEY.fleet_id.to_bytes(4, "little") + rnd_bytes
+    head = b"CQ" + bytes((fleet.FLEET_VERSION, ptype))
+    return head + KEY.fleet_id.to_bytes(4, "little") + rnd_bytes
 
 
 junk = st.one_of(

@@ -40,6 +40,7 @@ class FakeDrone:
         self.refuse = refuse or {}  # command code -> (result, detail)
         self.mode = 1  # ARMED on the ground
         self.executed: list[fp.Command] = []
+        self.answered: dict[int, tuple[int, int]] = {}  # command identity -> first answer
         self.commands: list[tuple[bytes, fp.FleetPacket]] = []  # (dest MAC, packet) heard
         self.ground_epochs: set[int] = set()
         self.rejected: Counter[str] = Counter()
@@ -91,7 +92,10 @@ class FakeDrone:
         self.commands.append((dest_mac, p))
         cmd = p.payload
         fresh = fp.check_echo(p.echo, self.seq.last)
-        if fresh is not None and cmd.command not in fp.FRESH_ECHO_EXEMPT:
+        identity = cmd.original_seq or p.seq  # as firmware_ref.radio: executed once
+        if identity in self.answered:
+            result, detail = self.answered[identity]  # a retransmission: the first answer
+        elif fresh is not None and cmd.command not in fp.FRESH_ECHO_EXEMPT:
             result, detail = fp.STALE_COMMAND, fp.STALE_DETAIL[fresh]
         elif cmd.command in self.refuse:
             result, detail = self.refuse[cmd.command]
@@ -99,6 +103,8 @@ class FakeDrone:
             result, detail = fp.ACCEPTED, 0
             self.executed.append(cmd)
             self.mode = {fp.TAKEOFF: 3, fp.LAND: 5, fp.ABORT: 6, fp.GOTO: 4}.get(cmd.command, 1)
+        if result != fp.STALE_COMMAND:
+            self.answered.setdefault(identity, (result, detail))
         ack = fp.Ack(command_seq=p.seq, command=cmd.command, result=result, detail=detail)
         return [self._rx(ack)]
 

@@ -190,6 +190,31 @@ def test_unanswered_command_is_retried_with_backoff_until_the_deadline():
     assert fleet.active == []
 
 
+def test_every_retransmission_names_the_first_attempt():
+    """The drone executes a command once (docs/fleet-protocol.md §7.1): every retry after
+    the first attempt carries that attempt's seq; a broadcast's unicast retries carry the
+    broadcast's."""
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    for drone_id in (1, 2):
+        fleet.handle_frame(Drone(drone_id).telemetry())
+    t0 = clock.t
+    fleet.command(fp.Command.takeoff(2500), 1, timeout=2.0)
+    sent = [p for _, _, p in run(fleet, clock, t0 + 2.5) if p.type == fp.COMMAND]
+    assert len(sent) >= 3
+    first = sent[0]
+    assert first.payload.original_seq == 0
+    assert {p.payload.original_seq for p in sent[1:]} == {first.seq}
+    assert all(p.payload == fp.Command.takeoff(2500) for p in sent)
+    t0 = clock.t
+    fleet.command(fp.Command.abort(), "all", timeout=1.0)
+    sent = [p for _, _, p in run(fleet, clock, t0 + 1.5) if p.type == fp.COMMAND]
+    broadcast = sent[0]
+    assert broadcast.dst == fp.BROADCAST_ID and broadcast.payload.original_seq == 0
+    assert {p.dst for p in sent[1:]} == {1, 2}
+    assert {p.payload.original_seq for p in sent[1:]} == {broadcast.seq}
+
+
 def test_abort_is_retried_faster_than_anything_else():
     clock = FakeClock()
     fleet = make_fleet(clock)
@@ -528,7 +553,7 @@ def test_every_reject_reason_is_counted_and_changes_nothing():
     tampered[-1] ^= 0x01
     foreign = Drone(1, key=OTHER_KEY).telemetry()
     v2 = bytearray(drone.telemetry().data)
-    v2[2] = 2
+    v2[2] = fp.FLEET_VERSION + 1  # another protocol version
     cases = [
         rx(b""),  # malformed
         rx(b"\x00" * 20),  # malformed: too short

@@ -64,6 +64,7 @@ class FakeDrone:
         self.off = False  # sends nothing (out of range)
         self.started = time.monotonic()
         self.executed: list[fp.Command] = []
+        self.answered: dict[int, tuple[int, int]] = {}  # command identity -> first answer
         self.heard: list[fp.FleetPacket] = []  # commands heard
         self.rejected: Counter[str] = Counter()
 
@@ -120,7 +121,10 @@ class FakeDrone:
         if cmd.command in self.mute:
             return []
         fresh = fp.check_echo(p.echo, self.seq.last)
-        if fresh is not None and cmd.command not in fp.FRESH_ECHO_EXEMPT:
+        identity = cmd.original_seq or p.seq  # as firmware_ref.radio: executed once
+        if identity in self.answered:
+            result, detail = self.answered[identity]  # a retransmission: the first answer
+        elif fresh is not None and cmd.command not in fp.FRESH_ECHO_EXEMPT:
             result, detail = fp.STALE_COMMAND, fp.STALE_DETAIL[fresh]
         elif cmd.command in self.refuse:
             result, detail = self.refuse[cmd.command]
@@ -129,6 +133,8 @@ class FakeDrone:
             self.executed.append(cmd)
             modes = {fp.TAKEOFF: 2, fp.LAND: 5, fp.ARM: 1, fp.DISARM: 0}
             self.mode = modes.get(cmd.command, self.mode)
+        if result != fp.STALE_COMMAND:
+            self.answered.setdefault(identity, (result, detail))
         ack = fp.Ack(command_seq=p.seq, command=cmd.command, result=result, detail=detail)
         return [self._rx(ack)]
 

@@ -107,16 +107,17 @@ def test_hand_built_takeoff_packet():
     echo = 2 << 32 | 100
     body = (
         b"CQ"  # magic
-        + bytes([1, 0x01])  # version 1, type COMMAND
+        + bytes([2, 0x01])  # version 2, type COMMAND
         + independent_fleet_id(KEY_BYTES).to_bytes(4, "little")
         + bytes([0, 3])  # src = ground station, dst = drone 3
         + bytes([0x09, 0, 0, 0, 0x07, 0, 0, 0])  # seq: counter 9, epoch 7 (little-endian u64)
         + bytes([0x64, 0, 0, 0, 0x02, 0, 0, 0])  # echo: counter 100, epoch 2
         + bytes([0x01])  # command TAKEOFF
+        + bytes(8)  # original_seq 0: a first attempt
         + bytes([0x88, 0x13, 0, 0])  # altitude_mm = 5000, int32 little-endian
     )
     expected = body + hmac_tag(KEY_BYTES, body)
-    assert len(expected) == 26 + 5 + 16
+    assert len(expected) == 26 + 13 + 16
     encoded = encode_packet(KEY, Command.takeoff(5000), src=0, dst=3, seq=seq, echo=echo)
     assert encoded == expected
     verdict = verify(expected, KEY)
@@ -153,11 +154,14 @@ def test_hand_built_ack_heartbeat_goto_payloads():
     unknown = heartbeat(home_lat_e7=no_home, home_lon_e7=no_home)
     assert unknown.to_bytes()[14:22] == b"\x00\x00\x00\x80" * 2
     goto = Command.goto(1_000, -2_000, -3_000, yaw_cdeg=-9_000, speed_mm_s=1_500)
-    assert goto.to_bytes() == bytes([4]) + struct.pack("<iiihH", 1000, -2000, -3000, -9000, 1500)
+    first = bytes([4]) + bytes(8)  # GOTO, original_seq 0
+    assert goto.to_bytes() == first + struct.pack("<iiihH", 1000, -2000, -3000, -9000, 1500)
     assert Command.goto(0, 0, 0).yaw_cdeg == fleet.YAW_KEEP
     for command, code in ((Command.land(), 2), (Command.abort(), 3), (Command.arm(), 5)):
-        assert command.to_bytes() == bytes([code])
-    assert Command.disarm().to_bytes() == b"\x06" and Command.ping().to_bytes() == b"\x07"
+        assert command.to_bytes() == bytes([code]) + bytes(8)
+    assert Command.disarm().to_bytes() == b"\x06" + bytes(8)
+    retry = Command.ping().retry_of(7 << 32 | 9)
+    assert retry.to_bytes() == b"\x07" + bytes([9, 0, 0, 0, 7, 0, 0, 0])  # u64 little-endian
 
 
 def test_largest_packet_fits_espnow_with_margin():
@@ -459,7 +463,7 @@ def test_insecure_key_is_a_different_fleet():
 def test_other_rejections():
     good = encode_packet(KEY, Command.ping(), src=0, dst=1, seq=make_seq(1, 1))
     assert verify(b"XY" + good[2:], KEY).reason == fleet.BAD_MAGIC
-    assert verify(good[:2] + b"\x02" + good[3:], KEY).reason == fleet.BAD_VERSION
+    assert verify(good[:2] + b"\x01" + good[3:], KEY).reason == fleet.BAD_VERSION
     assert verify(good[:3] + b"\x09" + good[4:], KEY).reason == fleet.MALFORMED
     assert verify(good[:10], KEY).reason == fleet.MALFORMED
     assert verify(good + bytes(300), KEY).reason == fleet.MALFORMED
@@ -468,7 +472,7 @@ def test_other_rejections():
     body[8] = 255  # src = broadcast
     assert verify(bytes(body) + hmac_tag(KEY_BYTES, bytes(body)), KEY).reason == fleet.MALFORMED
     body = bytearray(good[:-16])
-    body[-1] = 0  # command code 0
+    body[26] = 0  # command code 0
     assert verify(bytes(body) + hmac_tag(KEY_BYTES, bytes(body)), KEY).reason == fleet.MALFORMED
     with pytest.raises(FleetFormatError) as info:
         fleet.decode_unverified(b"CQ\x01")
@@ -488,7 +492,7 @@ def test_random_packets_never_raise():
             data = rng.randbytes(rng.randrange(0, 301))
             if rng.random() < 0.5 and len(data) >= 8:  # reach the checks behind the header
                 data = (
-                    b"CQ\x01"
+                    b"CQ\x02"
                     + bytes([rng.randrange(1, 5)])
                     + KEY.fleet_id.to_bytes(4, "little")
                     + data[8:]
@@ -773,3 +777,47 @@ def test_generate_key_checks_its_random_bytes():
     assert key == KEY and hash(key) == KEY.fleet_id
     with pytest.raises(ValueError, match="key"):
         FleetKey("00" * 32)
+
+
+# -- retransmissions: original_seq -----------------------------------------------------------
+
+
+def test_a_retransmission_names_its_first_attempt_and_equals_it():
+    first_seq, retry_seq = make_seq(4, 10), make_seq(4, 13)
+    takeoff = Command.takeoff(3000)
+    retry = takeoff.retry_of(first_seq)
+    assert takeoff.original_seq == 0 and retry.original_seq == first_seq
+    assert retry == takeoff and retry.altitude_mm == 3000  # the same command
+    assert retry.fields == {"command": fleet.TAKEOFF, "original_seq": first_seq,
+                            "altitude_mm": 3000}  # fmt: skip
+    data = encode_packet(KEY, retry, src=0, dst=2, seq=retry_seq, echo=make_seq(9, 1))
+    got = verify(data, KEY).packet.payload
+    assert got.original_seq == first_seq and got == takeoff
+    assert "original_seq" in repr(got)
+
+
+@pytest.mark.parametrize(
+    ("original", "why"),
+    [
+        (make_seq(4, 13), "not an earlier seq"),  # itself
+        (make_seq(4, 14), "not an earlier seq"),  # from the future
+        (make_seq(3, 12), "not an earlier seq"),  # another epoch
+    ],
+)
+def test_an_original_seq_that_is_not_an_earlier_attempt_is_refused(original, why):
+    retry = Command.arm().retry_of(original)
+    with pytest.raises(ValueError, match="original_seq"):
+        encode_packet(KEY, retry, src=0, dst=2, seq=make_seq(4, 13))
+    # the same bytes, forged past the encoder, are MALFORMED at the receiver
+    body = bytearray(encode_packet(KEY, Command.arm(), src=0, dst=2, seq=make_seq(4, 13))[:-16])
+    body[27:35] = original.to_bytes(8, "little")
+    verdict = verify(bytes(body) + KEY.tag(bytes(body)), KEY)
+    assert verdict.reason == fleet.MALFORMED and why in verdict.detail
+
+
+def test_original_seq_values_are_checked():
+    for bad in (-1, 1, (1 << 32) - 1, 1 << 64, True, 1.5):
+        with pytest.raises(ValueError, match="original_seq"):
+            Command(fleet.PING, original_seq=bad)
+    with pytest.raises(ValueError, match="original_seq"):
+        Command.ping().retry_of(0)

@@ -119,6 +119,8 @@ def test_take_off_all_land_one_silence_and_abort_with_packet_loss(fleet):
     for i in (1, 2, 3):
         r = abort.results[i]
         assert r.ok and r.rtt_s is not None, r.as_dict()  # (round trips: bench/fleet.py)
+        # whichever attempt got through, the answer is the first one's: executed once
+        assert r.result == fp.ACCEPTED, r.as_dict()
     descended = lambda: all(z(sim, i) > b + 0.5 for i, b in zip((1, 2, 3), before, strict=True))  # noqa: E731
     assert gs.run_until(descended, 5.0)
     assert not any(d.crashed for d in sim.drones)
