@@ -50,6 +50,7 @@ Results and the fleet ACK codes (``int(result)`` *is* the ACK result code)
 | NOT_FLYING       | 9 NOT_FLYING           | LAND, ABORT, GOTO, mission on the ground     |
 | IN_FAILSAFE      | 10 FAILSAFE_ACTIVE     | GOTO/mission in FAILSAFE while its cause     |
 |                  |                        | (battery, sensor, GNSS) is still present     |
+| BUSY             | 5 BUSY                 | ARM/TAKEOFF before the first battery reading |
 | SENSOR_UNHEALTHY | 11 PREARM_FAILED       | ARM/TAKEOFF with a pre-arm fault, GOTO/      |
 |                  |                        | mission with an in-flight fault; no estimate |
 |                  |                        | yet (before the first update)                |
@@ -98,6 +99,11 @@ ABORT are already ending the flight and are not interrupted.
   ``cmd.gnss_loss_rate``; the horizontal loops are switched off (``xy_control`` = 0:
   level attitude) as long as GNSS is lost, in every mode. A fix back clears the cause
   (the operator may then command again).
+- Battery readings (``State.battery_v``): 0 = none yet (ARM and TAKEOFF answer BUSY: the
+  drone is still starting), :data:`BATTERY_UNMONITORED` (-1) = no sensor (an FC reporting
+  exactly 0 V, SITL's and a real F411's without a divider; or ``batt.source`` 0): arming is
+  allowed, the battery failsafes cannot act and BATTERY_UNMONITORED is set in the health
+  flags so the operator sees it; above 0: the voltage, checked as below.
 - BATTERY_LOW: battery below ``cmd.battery_low_v`` continuously for
   ``cmd.battery_debounce_ms`` (a sample above restarts the debounce: sag under load is
   short) → land at ``cmd.land_rate``. BATTERY_CRITICAL: one sample below
@@ -159,6 +165,7 @@ from firmware_ref.params import PARAMS, Params
 from protocol import fleet
 
 __all__ = [
+    "BATTERY_UNMONITORED",
     "FLEET_RESULT",
     "FLIGHT_FAULTS",
     "FLYING_MODES",
@@ -250,11 +257,14 @@ MAG_FAULT = _H["MAG_FAULT"]
 GNSS_FAULT = _H["GNSS_FAULT"]
 FC_LINK_LOST = _H["FC_LINK_LOST"]
 ESTIMATOR_FAULT = _H["ESTIMATOR_FAULT"]
-PREARM_FAULTS = BARO_FAULT | MAG_FAULT | GNSS_FAULT | FC_LINK_LOST | ESTIMATOR_FAULT
+FC_IMU_SCALE = _H["FC_IMU_SCALE"]
+PREARM_FAULTS = BARO_FAULT | MAG_FAULT | GNSS_FAULT | FC_LINK_LOST | ESTIMATOR_FAULT | FC_IMU_SCALE
 FLIGHT_FAULTS = BARO_FAULT | FC_LINK_LOST | ESTIMATOR_FAULT
 _GROUND_LINK_LOST = _H["GROUND_LINK_LOST"]
 _BATTERY_LOW = _H["BATTERY_LOW"]
 _BATTERY_CRITICAL = _H["BATTERY_CRITICAL"]
+_BATTERY_UNMONITORED = _H["BATTERY_UNMONITORED"]
+BATTERY_UNMONITORED = -1  # State.battery_v: no voltage sensor (not a voltage: below zero)
 
 LINK_NEVER = -(1 << 62)  # State.link_rx_us before the first ground packet
 MAX_WAYPOINTS = 32  # a mission fits a static array in C
@@ -407,6 +417,7 @@ class Commander:
         "_batt_crit",
         "_batt_low",
         "_batt_low_since",
+        "_batt_source",
         "_batt_v",
         "_climb_rate",
         "_cmd_link_us",
@@ -499,6 +510,7 @@ class Commander:
         self._max_radius = q(p["cmd.max_radius"])
         self._takeoff_alt = q(p["cmd.takeoff_alt"])
         self._low_v = q(p["cmd.battery_low_v"])
+        self._batt_source = p["batt.source"]
         self._crit_v = q(p["cmd.battery_critical_v"])
         self._link_timeout_us = _ms(p, "cmd.link_timeout_ms")
         self._link_land_us = _ms(p, "cmd.link_loss_land_ms")
@@ -581,8 +593,11 @@ class Commander:
 
     @property
     def faults(self) -> int:
-        """The health bits the commander owns (GROUND_LINK_LOST, BATTERY_LOW/CRITICAL)."""
+        """The health bits the commander owns (GROUND_LINK_LOST, BATTERY_LOW/CRITICAL,
+        BATTERY_UNMONITORED)."""
         bits = _GROUND_LINK_LOST if self._link_lost else 0
+        if self._batt_v == BATTERY_UNMONITORED:
+            bits |= _BATTERY_UNMONITORED
         if self._batt_low:
             bits |= _BATTERY_LOW
         if self._batt_crit:
@@ -751,7 +766,10 @@ class Commander:
         bad = self._health & PREARM_FAULTS
         if bad:
             return self._answer(Result.SENSOR_UNHEALTHY, bad)
-        if self._batt_low or self._batt_v < self._low_v:
+        v = self._batt_v
+        if v == 0:
+            return self._answer(Result.BUSY)  # no battery reading yet: still starting
+        if v != BATTERY_UNMONITORED and (self._batt_low or v < self._low_v):
             return self._answer(Result.BATTERY_LOW, self._battery_mv())
         return None
 
@@ -954,10 +972,11 @@ class Commander:
         self._est_yaw = state.yaw
         self._thrust = state.thrust
         health = self._health = state.health
-        self._batt_v = v = state.battery_v
+        v = state.battery_v if self._batt_source else BATTERY_UNMONITORED
+        self._batt_v = v
 
-        # Monitors (0 V: no reading yet, as before the FC link's first MSP_ANALOG; pre-arm
-        # still refuses then, as the voltage is below the low threshold)
+        # Monitors (0: no reading yet, before the FC link's first MSP_ANALOG, and
+        # BATTERY_UNMONITORED: nothing to act on; pre-arm tells them apart)
         if v <= 0:
             pass
         elif v < self._crit_v:

@@ -40,9 +40,21 @@ attitude the firmware's position loops use (:class:`FcAttitude`; yaw comes from 
 own compass through the heading filter, as the F411 has none); MSP_RAW_IMU's accelerometer
 (Betaflight's body frame is forward-left-up) becomes the specific force in FRD for the
 position filters; MSP_STATUS the FC's armed state, angle mode and arming-disable flags;
-MSP_ANALOG the battery voltage. No valid frame for ``fc.lost_ms`` sets FC_LINK_LOST, armed
-commanded but not reached for ``fc.arm_block_ms`` sets FC_ARMING_BLOCKED
+MSP_ANALOG the battery voltage (exactly 0 V: the FC measures none, as SITL and an F411 without
+a voltage divider: ``commander.BATTERY_UNMONITORED``). No valid frame for ``fc.lost_ms`` sets
+FC_LINK_LOST, armed commanded but not reached for ``fc.arm_block_ms`` sets FC_ARMING_BLOCKED
 (``protocol.fleet.HEALTH_BITS``); the commander acts on them.
+
+The accelerometer's scale is learned, not assumed: what MSP_RAW_IMU sends per g depends on
+the Betaflight version (accADC divided by the MultiWii scale up to 4.4, raw from 4.5) and on
+the sensor (MPU6000 2048 per g, SITL 256). The identification narrows it to a few values
+(``protocol.msp.raw_imu_acc_scales``); then, disarmed and at rest, ``fc.scale_samples``
+readings whose magnitudes agree within ``fc.scale_tolerance`` give the measured 1 g, and the
+nearest candidate within that tolerance is taken (``fc.acc_lsb_per_g`` > 0: only that one).
+Until a scale is taken FC_IMU_SCALE is set (a pre-arm fault: arming is refused) and the
+specific force is passed on normalised to 1 g, so the estimators at rest see gravity; a
+measured 1 g that matches no candidate keeps it set (the FC moves, or its scale is unknown).
+The gyro is not used (the FC flies the attitude).
 """
 
 from __future__ import annotations
@@ -50,6 +62,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from firmware_ref import fixed as fx
+from firmware_ref.commander import BATTERY_UNMONITORED
 from firmware_ref.estimation import HeadingFilter
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
@@ -60,7 +73,8 @@ __all__ = ["FcAttitude", "LinkBudget", "MspFcLink", "Sticks"]
 
 FC_LINK_LOST = HEALTH_BITS["FC_LINK_LOST"]
 FC_ARMING_BLOCKED = HEALTH_BITS["FC_ARMING_BLOCKED"]
-FAULT_BITS = FC_LINK_LOST | FC_ARMING_BLOCKED
+FC_IMU_SCALE = HEALTH_BITS["FC_IMU_SCALE"]
+FAULT_BITS = FC_LINK_LOST | FC_ARMING_BLOCKED | FC_IMU_SCALE
 
 BOX_ARM = 0  # permanent box ids (msp_box.c)
 BOX_ANGLE = 1
@@ -213,7 +227,12 @@ class MspFcLink:
         self._channels = p["fc.rc_channels"]
         self.sticks = Sticks(p)
         self._g = fx.from_float(p["vehicle.gravity"])
-        self._acc_lsb = p["fc.acc_lsb_per_g"]
+        self._acc_fixed = p["fc.acc_lsb_per_g"]  # 0: learn it
+        self._scale_tol_ppm = round(p["fc.scale_tolerance"] * 1_000_000)
+        self._scale_n = p["fc.scale_samples"]
+        self.acc_lsb_per_g: int | None = None  # learned (or confirmed) at rest
+        self.rest_lsb: int | None = None  # the last measured 1 g at rest, LSB
+        self._rest: list[int] = []  # magnitudes of the latest readings at rest
         self._timeout_us = p["fc.reply_timeout_ms"] * 1000
         self._lost_us = p["fc.lost_ms"] * 1000
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
@@ -324,7 +343,13 @@ class MspFcLink:
             self.attitude.set_fc(roll, pitch)
         elif cmd == msp.MSP_RAW_IMU:
             ax, ay, az = f["acc"]
-            g, lsb = self._g, self._acc_lsb
+            magnitude = fx.isqrt(ax * ax + ay * ay + az * az)
+            if self.acc_lsb_per_g is None:
+                self._learn_scale(magnitude)
+            lsb = self.acc_lsb_per_g
+            if lsb is None:
+                lsb = magnitude if magnitude > 0 else 1  # provisional: 1 g as it reads
+            g = self._g
             sensors.ax = fx.muldiv(ax, g, lsb)
             sensors.ay = -fx.muldiv(ay, g, lsb)
             sensors.az = -fx.muldiv(az, g, lsb)
@@ -334,11 +359,12 @@ class MspFcLink:
             self.motor_us = tuple(f["motor"][:4])  # Betaflight's order, "external" µs
         elif cmd == msp.MSP_ANALOG:
             v = f.get("batteryVoltage")
-            self.battery_v = (
+            v = (
                 fx.muldiv(v, fx.ONE, 100)
                 if v is not None
                 else fx.muldiv(f["legacyBatteryVoltage"], fx.ONE, 10)
             )
+            self.battery_v = v if v > 0 else BATTERY_UNMONITORED  # 0 V: no sensor
             sensors.battery_v = self.battery_v
         elif cmd == msp.MSP_API_VERSION:
             self.api_version = (f["apiVersionMajor"], f["apiVersionMinor"])
@@ -358,6 +384,30 @@ class MspFcLink:
     def _check_identified(self) -> None:
         if self._step >= len(IDENTIFY):
             self.identified = True
+
+    def _learn_scale(self, magnitude: int) -> None:
+        """One accelerometer reading while the scale is unknown (see the module doc)."""
+        if self.armed or not self.identified:
+            self._rest.clear()  # only readings at rest, once the FC is known, count
+            return
+        rest = self._rest
+        rest.append(magnitude)
+        if len(rest) > self._scale_n:
+            del rest[0]
+        if len(rest) < self._scale_n:
+            return
+        mean = sum(rest) // len(rest)
+        tol = self._scale_tol_ppm
+        if mean <= 0 or (max(rest) - min(rest)) * 1_000_000 > tol * mean:
+            return  # moving (or silent): not a measurement of 1 g
+        self.rest_lsb = mean
+        if self._acc_fixed:
+            candidates: tuple[int, ...] = (self._acc_fixed,)
+        else:
+            candidates = msp.raw_imu_acc_scales(self.variant, self.api_version)
+        best = min(candidates, key=lambda c: abs(mean - c) * 1_000_000 // c)
+        if abs(mean - best) * 1_000_000 <= tol * best:
+            self.acc_lsb_per_g = best
 
     def _on_status(self, f) -> None:
         active = msp.active_boxes(f, self.box_ids) if self.box_ids else []
@@ -433,8 +483,8 @@ class MspFcLink:
     # -- health ---------------------------------------------------------------------------
 
     def faults(self, now_us: int) -> int:
-        """FC_LINK_LOST and FC_ARMING_BLOCKED as they stand at ``now_us``."""
-        bits = 0
+        """FC_LINK_LOST, FC_ARMING_BLOCKED and FC_IMU_SCALE as they stand at ``now_us``."""
+        bits = 0 if self.acc_lsb_per_g is not None else FC_IMU_SCALE
         heard = self.last_rx_us if self.last_rx_us is not None else self._started_us
         if heard is not None and now_us - heard > self._lost_us:
             bits |= FC_LINK_LOST

@@ -59,8 +59,9 @@ MAVLink telemetry rates).
   acc·g/1000 with no sign change (the firmware's Sensors are FRD specific force too). An FC
   that reports the other sign would need it flipped here. The gyro fields are not used
   (as with MSP: the FC runs the rate loops).
-- SYS_STATUS: voltage_battery (mV; UINT16_MAX = not measured, ignored) becomes
-  ``battery_v`` and ``sensors.battery_v`` (Q16 V).
+- SYS_STATUS: voltage_battery (mV) becomes ``battery_v`` and ``sensors.battery_v`` (Q16 V);
+  UINT16_MAX (the spec's "not sent") and 0 (no sensor) become
+  ``commander.BATTERY_UNMONITORED``.
 
 Health: no valid message from the FC for ``fc.lost_ms`` (from the first ``receive``, or from
 the last message) sets FC_LINK_LOST; armed commanded but a HEARTBEAT received
@@ -87,6 +88,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_ref import fixed as fx
+from firmware_ref.commander import BATTERY_UNMONITORED
 from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, FcAttitude, Sticks
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
@@ -266,9 +268,11 @@ class MavlinkFcLink:
             self.motor_us = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
         elif name == "SYS_STATUS":
             mv = msg.voltage_battery
-            if mv != mav.UINT16_MAX:
+            if mv == mav.UINT16_MAX or mv == 0:  # "not sent" by the spec; 0: no sensor
+                self.battery_v = BATTERY_UNMONITORED
+            else:
                 self.battery_v = fx.muldiv(mv, fx.ONE, 1000)
-                sensors.battery_v = self.battery_v
+            sensors.battery_v = self.battery_v
 
     motor_us: tuple[int, ...] = ()  # SERVO_OUTPUT_RAW servo1..4 (µs), the FC's own order
 

@@ -224,6 +224,8 @@ HEALTH_BITS = {
     "IMPACT_DETECTED": 1 << 9,
     "FC_ARMING_BLOCKED": 1 << 10,
     "SCHEDULER_OVERRUN": 1 << 11,
+    "BATTERY_UNMONITORED": 1 << 12,  # no voltage to act on: the low-battery failsafe is off
+    "FC_IMU_SCALE": 1 << 13,  # the FC's accelerometer scale is not known (yet), or wrong
 }
 
 # Rejection reasons (verify, check_addressing, ReplayWindow, check_echo/check_epoch)

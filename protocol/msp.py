@@ -63,11 +63,20 @@ MSP_SET_RAW_RC 200        <      channels: u16 µs per channel in *raw* RX order
 MSP_SET_MOTOR 214         <      motor: u16 per motor (1000–2000)
 ========================  =====  ==========================================================
 
-MSP_RAW_IMU units: acc is accADC divided by Betaflight's "MultiWii units" scale (msp.c: 8 if
-acc_1G > 2048, 4 if > 1024, 2 if >= 512, else 1; SITL's 256 LSB/g goes out unscaled, +256
-when level). gyro is gyroRateDps(): firmware that divides gyroADCf by the sensor scale sends
-raw LSB (master SITL observed 16.384 LSB per °/s, 939 at 1 rad/s), firmware whose
-gyroRateDps() returns gyroADCf sends °/s. mag is magADC, raw.
+MSP_RAW_IMU units (Betaflight ``src/main/msp/msp.c`` and ``sensors/gyro_init.c`` at tags
+4.4.0, 4.5.0 and master): the accelerometer up to 4.4.x is ``accADC / scale`` with the
+"MultiWii units" scale 8 if acc_1G > 2048, 4 if > 1024, 2 if >= 512, else 1 (an MPU6000,
+acc_1G 2048, sends 512 per g; SITL, acc_1G 256, sends 256); from 4.5.0 (commit 4c86e31d1e,
+PR #13026, API 1.46) it is ``accADC`` itself (MPU6000 2048 per g, SITL 256 per g). The gyro
+is ``gyroRateDps()`` = ``gyroADCf / scale`` in all three, i.e. raw LSB (16.384 per °/s for
+a 2000 °/s sensor, and for SITL, whose virtual gyro has that scale: 939 at 1 rad/s), not °/s
+despite the name. mag is magADC, raw. :func:`raw_imu_acc_scales` lists the accelerometer
+scales an FC may send by its identification; the scale itself is the FC's sensor's, so a
+receiver checks it at rest (1 g).
+
+MSP_BOXIDS and MSP_BOXNAMES take an optional page byte in the request (master
+``serializeBoxReply``): page n holds boxes 32·n … 32·n + 31; a page shorter than 32 is the
+last (firmware without paging ignores the byte and sends all).
 
 Requests of the read commands carry no layout (an empty request decodes to ``{}``); the
 replies of the write commands are empty acks (``{}``); error frames decode to ``{}``.
@@ -117,6 +126,7 @@ __all__ = [
     "JUMBO_FRAME_SIZE_LIMIT",
     "MAX_MODE_RANGE_STEP",
     "MAX_SUPPORTED_RC_CHANNEL_COUNT",
+    "MSP_API_RAW_ACC",
     "MSP_PORT_INBUF_SIZE",
     "MSP_PORT_OUTBUF_SIZE",
     "RX_MAPPABLE_CHANNEL_COUNT",
@@ -138,6 +148,7 @@ __all__ = [
     "flight_mode_flags",
     "internal_from_raw",
     "raw_from_internal",
+    "raw_imu_acc_scales",
     "rcmap_from_string",
     "rcmap_to_string",
     "step_to_us",
@@ -508,6 +519,23 @@ def flight_mode_flags(status_fields: Mapping[str, Any]) -> int:
     ``extraFlightModeFlags`` bytes (bits 32 and up). Bit i is the i-th box of MSP_BOXIDS."""
     extra = status_fields.get("extraFlightModeFlags", b"")
     return status_fields["flightModeFlags"] | int.from_bytes(extra, "little") << 32
+
+
+MSP_API_RAW_ACC = (1, 46)  # MSP_API_VERSION (major, minor) from which MSP_RAW_IMU sends accADC raw
+_ACC_1G = (256, 512, 1024, 2048, 4096)  # accelerometer scales of Betaflight's drivers (per g)
+
+
+def raw_imu_acc_scales(variant: str, api_version: tuple[int, int] | None) -> tuple[int, ...]:
+    """The accelerometer scales (LSB per g) an FC identified by ``variant`` (MSP_FC_VARIANT)
+    and ``api_version`` (MSP_API_VERSION major, minor) may send in MSP_RAW_IMU, most likely
+    first. Betaflight before API 1.46 divides by the MultiWii scale: 512 (acc_1G 1024 and
+    up) or 256 (acc_1G 512 and below, SITL); from 1.46 the sensor's own acc_1G. Another
+    variant or an unknown version: any of them."""
+    if variant == "BTFL" and api_version is not None:
+        if tuple(api_version) < MSP_API_RAW_ACC:
+            return (512, 256)
+        return (2048, 256, 4096, 1024, 512)
+    return (512, 2048, 256, 1024, 4096)
 
 
 def active_boxes(status_fields: Mapping[str, Any], permanent_ids: Sequence[int]) -> list[int]:

@@ -36,7 +36,9 @@ rear-left. ``sim_bridge.fc.motor_order`` maps between them.
 
 from __future__ import annotations
 
+import calendar
 import collections
+import contextlib
 import math
 import socket
 import struct
@@ -46,6 +48,7 @@ from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 from firmware_ref.params import Params
+from protocol import msp
 from sim_bridge.fc.motor_order import betaflight_to_thesis
 from sim_bridge.world.environment import World
 
@@ -73,6 +76,7 @@ __all__ = [
     "STANDARD_GRAVITY",
     "TCP_BASE_PORT",
     "BetaflightSitl",
+    "FcClockProbe",
     "SitlCounters",
     "SitlFc",
     "fdm_packet",
@@ -88,6 +92,10 @@ FDM_PORT = 9003  # fdm_packet, simulator → SITL
 RC_PORT = 9004  # rc_packet, simulator → SITL
 TCP_BASE_PORT = 5760  # UART N listens on TCP 5760 + N
 MSP_UART = 1  # the UART that carries MSP by default
+PROBE_UART = 2  # the second MSP port (msp_uart_2 = UART2) the bridge reads SITL's clock on
+MSP_RTC = 247  # MSP_RTC: the FC's real-time clock (millis()-based once set)
+MSP_SET_RTC = 246  # seconds (u32) and milliseconds (u16)
+MIN_GAP_RATIO = 0.9  # two FDM packets never closer in wall time than 0.9 × their Δsim
 
 # -- packet layouts (target/SITL/target.h; native x86-64, little-endian) ------------------------
 FDM_FORMAT = "<18d"  # timestamp, gyro[3], accel[3], quat[4] (w,x,y,z), vel[3], pos[3], pressure
@@ -266,7 +274,8 @@ class SitlCounters:
     the pacing re-based on the wall clock after the simulation fell behind it;
     ``long_steps``: packets more than ``MAX_FDM_STEP_S`` of sim time after the previous (SITL
     keeps its old clock rate); ``waited_s``: wall time slept by the pacing;
-    ``clock_ratio_max``: the largest Δsim/Δwall between two consecutive packets."""
+    ``clock_ratio_max``: the largest Δsim/Δwall between two consecutive packets, as they
+    left (what SITL computes from them also carries its own receive delay)."""
 
     fdm_sent: int = 0
     skipped: int = 0
@@ -289,17 +298,19 @@ class BetaflightSitl:
     127.0.0.1:9002; SITL sends them to its ``--ip``, default 127.0.0.1). Port 0 binds a free
     port (tests); ``servo_address`` tells which.
 
-    Pacing: ``min_interval_s`` is the least wall time between two FDM packets; a packet's
-    sim time since the first packet may not exceed the wall time since it minus ``trail_s``.
+    Pacing: two FDM packets are never closer in wall time than ``min_gap_ratio`` (0.9) of
+    their Δsim, nor than ``min_interval_s``; a packet's sim time since the first packet may
+    not exceed the wall time since it minus ``trail_s``.
     A packet that is not yet due is slept for (``pacing="wait"``: the link then paces the
     caller's loop) or refused (``pacing="skip"``: ``send_state`` returns False). When the
     simulation falls more than ``max_lag_s`` behind that schedule the schedule is re-based on
-    the wall clock, so a slow spell is not followed by a catch-up burst. The last ``spin_s``
-    of a wait is spent polling the clock instead of sleeping: on hosts whose sleeps overshoot
-    by a millisecond or more (virtual machines) this keeps the FDM intervals even, and so
-    SITL's clock rate, at the cost of a busy core while waiting (0: sleep only). ``clock``
-    (s, monotonic) and ``sleep`` are injectable for tests (with a fake clock keep ``spin_s``
-    0).
+    the wall clock, so a slow spell is not followed by a catch-up burst: every pair of
+    packets gives SITL a Δsim/Δwall of at most 1/0.9. The last ``spin_s`` of a wait may be
+    spent polling the clock instead of sleeping (default 0: sleep only). Spinning keeps the
+    intervals even where sleeps overshoot, but on a 2-core host it takes the core SITL's
+    receive thread needs: SITL stamps a packet when that thread takes it, so packets it takes
+    late in a bunch run its clock fast (measured: 1.01–1.27× with a spinning sender, 1.002×
+    with a sleeping one). ``clock`` (s, monotonic) and ``sleep`` are injectable for tests.
 
     Per tick (e.g. 1 kHz, FDM every tick or every 2nd)::
 
@@ -324,7 +335,8 @@ class BetaflightSitl:
         trail_s: float = 0.001,
         max_lag_s: float = 0.002,
         pacing: str = "wait",
-        spin_s: float = 0.0015,
+        spin_s: float = 0.0,
+        min_gap_ratio: float = MIN_GAP_RATIO,
         mirror_gps: bool = False,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
@@ -352,11 +364,15 @@ class BetaflightSitl:
         self.max_lag_s = max_lag_s
         self.pacing = pacing
         self.spin_s = spin_s
+        if not 0.0 <= min_gap_ratio <= 1.0:
+            raise ValueError(f"min_gap_ratio {min_gap_ratio!r} is not in [0, 1]")
+        self.min_gap_ratio = min_gap_ratio
         self.mirror_gps = mirror_gps
         self._clock = clock
         self._sleep = sleep
         self.counters = SitlCounters()
         self._latencies: collections.deque[float] = collections.deque(maxlen=10000)
+        self._ratios: collections.deque[float] = collections.deque(maxlen=100_000)
         self._sent_real: collections.deque[float] = collections.deque(maxlen=256)
         self._epoch: tuple[float, float] | None = None  # (wall, sim) the schedule counts from
         self._first: tuple[float, float] | None = None  # (wall, sim) of the first FDM packet
@@ -461,7 +477,8 @@ class BetaflightSitl:
             self._epoch = (now - (t_s - sim0) - self.trail_s, sim0)
             self.counters.reanchored += 1
             due = now
-        release = max(due, self._last_wall + self.min_interval_s)
+        gap = max(self.min_interval_s, self.min_gap_ratio * (t_s - self._last_t))
+        release = max(due, self._last_wall + gap)
         if now >= release:
             return True
         if self.pacing == "skip":
@@ -489,7 +506,9 @@ class BetaflightSitl:
             if d_sim >= MAX_FDM_STEP_S:
                 c.long_steps += 1
             elif d_wall > 0.0:
-                c.clock_ratio_max = max(c.clock_ratio_max, d_sim / d_wall)
+                ratio = d_sim / d_wall
+                c.clock_ratio_max = max(c.clock_ratio_max, ratio)
+                self._ratios.append(ratio)
         self._last_t, self._last_wall = t_s, wall
         c.fdm_sent += 1
         self._sent_real.append(time.time())  # the kernel's receive stamps are CLOCK_REALTIME
@@ -587,6 +606,10 @@ class BetaflightSitl:
         if self._first is not None and self._last_wall > self._first[0]:
             ratio = (self._last_t - self._first[1]) / (self._last_wall - self._first[0])
         out["clock_ratio_mean"] = ratio
+        pairs = sorted(self._ratios)
+        n = len(pairs)
+        out["send_ratio_p50"] = pairs[n // 2] if n else None
+        out["send_ratio_p99"] = pairs[min(n - 1, (99 * n) // 100)] if n else None
         return out
 
     def close(self) -> None:
@@ -600,6 +623,135 @@ class BetaflightSitl:
         self.close()
 
 
+# -- SITL's own clock ------------------------------------------------------------------------
+
+
+class FcClockProbe:
+    """Betaflight's own clock during a run, read over a second MSP port.
+
+    SITL's ``millis()`` runs at wall time × its ``simRate`` (module docstring), so what it
+    believes the time is can drift from the simulation's even when the packets leave evenly.
+    This reads it: on connecting to the MSP port ``host:port`` (SITL's UART2 with
+    ``msp_uart_2 = UART2``: TCP 5762, so the firmware's link on UART1 is untouched) it sets
+    the FC's real-time clock (MSP_SET_RTC), which Betaflight then keeps as an offset on
+    ``millis()``; every ``every_s`` of sim time it asks MSP_RTC back. A reply is dated at the
+    middle of its request's round trip in sim time. ``ratios`` are Δfc/Δsim over pairs of
+    replies at least ``window_s`` of sim time apart: 1.0 when SITL's clock keeps sim time,
+    1.2 when it runs 20 % fast. The round trip (up to a serial task period, 10 ms, each way)
+    bounds one ratio's error by about 2·0.01/``window_s``. ``error`` says why nothing was
+    measured (the port is closed: SITL not provisioned with a second MSP port)."""
+
+    RTC_EPOCH_S = 1_000_000_000  # what the FC's clock is set to at the first sample
+
+    def __init__(self, host: str, port: int, *, every_s: float = 0.25,
+                 window_s: float = 2.0) -> None:  # fmt: skip
+        self.every_s = every_s
+        self.window_s = window_s
+        self.samples: list[tuple[float, int]] = []  # (sim s, fc ms)
+        self.error: str | None = None
+        self._parser = msp.MspParser(msp.DIR_REPLY + msp.DIR_ERROR)
+        self._pending: float | None = None
+        self._next = 0.0
+        self._sock: socket.socket | None = None
+        try:
+            sock = socket.create_connection((host, port), timeout=1.0)
+        except OSError as e:
+            self.error = f"no MSP port at {host}:{port} ({e.strerror or e})"
+            return
+        sock.setblocking(False)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = sock
+        self._send(msp.encode_request(MSP_SET_RTC, struct.pack("<IH", self.RTC_EPOCH_S, 0)))
+
+    def _send(self, data: bytes) -> None:
+        if self._sock is None:
+            return
+        try:
+            self._sock.sendall(data)
+        except OSError as e:
+            self.error = f"MSP port lost ({e.strerror or e})"
+            self.close()
+
+    def poll(self, t_s: float) -> None:
+        """Read what came back; ask again when due. ``t_s``: the simulation's time now."""
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            data = sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            data = None
+        except OSError as e:
+            self.error = f"MSP port lost ({e.strerror or e})"
+            self.close()
+            return
+        if data == b"":
+            self.error = "SITL closed the MSP port"
+            self.close()
+            return
+        for frame in self._parser.feed(data or b""):
+            if frame.cmd == MSP_RTC and self._pending is not None:
+                fc_ms = _rtc_millis(bytes(frame.payload))
+                if fc_ms is not None:
+                    self.samples.append(((self._pending + t_s) / 2, fc_ms))
+                self._pending = None
+        if self._pending is not None and t_s - self._pending > 1.0:
+            self._pending = None  # unanswered: ask again
+        if self._pending is None and t_s >= self._next:
+            self._pending = t_s
+            self._next = t_s + self.every_s
+            self._send(msp.encode_request(MSP_RTC))
+
+    @property
+    def ratios(self) -> list[float]:
+        out = []
+        samples = self.samples
+        j = 0
+        for t0, fc0 in samples:
+            while j < len(samples) and samples[j][0] - t0 < self.window_s:
+                j += 1
+            if j == len(samples):
+                break
+            t1, fc1 = samples[j]
+            out.append((fc1 - fc0) / 1000.0 / (t1 - t0))
+        return out
+
+    def stats(self) -> dict[str, float | None]:
+        """``fc_clock_ratio_p50`` / ``_p1`` / ``_p99`` of :attr:`ratios`, and
+        ``fc_clock_ratio_run`` from the first reply to the last."""
+        r = sorted(self.ratios)
+        n = len(r)
+        run = None
+        if len(self.samples) > 1 and self.samples[-1][0] > self.samples[0][0]:
+            (t0, f0), (t1, f1) = self.samples[0], self.samples[-1]
+            run = (f1 - f0) / 1000.0 / (t1 - t0)
+        return {
+            "fc_clock_ratio_p50": r[n // 2] if n else None,
+            "fc_clock_ratio_p1": r[n // 100] if n else None,
+            "fc_clock_ratio_p99": r[min(n - 1, (99 * n) // 100)] if n else None,
+            "fc_clock_ratio_run": run,
+        }
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+
+def _rtc_millis(payload: bytes) -> int | None:
+    """MSP_RTC's date and time (year u16, month, day, hours, minutes, seconds, millis u16)
+    as milliseconds since 1970; None for an empty reply (the FC's clock is not set)."""
+    if len(payload) < 9:
+        return None
+    year, month, day, hours, minutes, seconds, millis = struct.unpack_from("<HBBBBBH", payload)
+    try:
+        stamp = calendar.timegm((year, month, day, hours, minutes, seconds, 0, 0, 0))
+    except (ValueError, OverflowError):
+        return None
+    return stamp * 1000 + millis
+
+
 # -- behind the runner's flight-controller interface (sim_bridge.fc.interface) ----------------
 
 
@@ -608,17 +760,30 @@ class SitlFc:
     feeds its state packet over UDP and flies the motor outputs it sends back; the firmware's
     FC link talks MSP to SITL's UART1 TCP port. Runs in real time: SITL's clock follows
     the packets' pace, so the bridge paces each state packet against the wall clock itself
-    (sim time trailing wall time by ``trail_s``); see docs/betaflight-sitl.md."""
+    (sim time trailing wall time by ``trail_s``); see docs/betaflight-sitl.md.
+
+    ``ports`` are :class:`BetaflightSitl`'s options, plus ``fdm_every`` (runner ticks per
+    state packet, default 2: 500 Hz at the 1 kHz tick) and ``probe_port`` (the second MSP
+    port :class:`FcClockProbe` reads SITL's clock on; default TCP 5760 + 2, None: none). SITL
+    takes the rate of its clock from each pair of packets and the error of one interval
+    weighs in squared, so fewer packets keep its clock closer: at 1 kHz a receive jitter of
+    0.1 ms makes it run about 1 % fast, at 500 Hz a quarter of that."""
 
     protocol = "msp"
     measures_imu = True
     realtime = False  # the bridge paces; a second pacer would only see its trail as lateness
 
-    def __init__(self, params: Params, host: str, world: World, ports: dict[str, int]) -> None:
+    def __init__(self, params: Params, host: str, world: World, ports: dict[str, Any]) -> None:
         from sim_bridge.links import open_link
 
-        self.sitl = BetaflightSitl(host, **ports)
+        options = dict(ports)
+        self.fdm_every = int(options.pop("fdm_every", 2))
+        probe_port = options.pop("probe_port", TCP_BASE_PORT + PROBE_UART)
+        if self.fdm_every < 1:
+            raise ValueError(f"fdm_every {self.fdm_every!r}: at least one tick per packet")
+        self.sitl = BetaflightSitl(host, **options)
         self.world = world
+        self._ticks = 0
         try:
             self.uart = open_link(self.sitl.msp_url, baud=params["fc.baud"])
         except OSError as exc:
@@ -627,16 +792,32 @@ class SitlFc:
                 f"cannot reach Betaflight SITL's MSP port at {self.sitl.msp_url} ({exc}); "
                 "is SITL running? see docs/betaflight-sitl.md"
             ) from None
+        self.probe = None if probe_port is None else FcClockProbe(host, probe_port)
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
-        return self.sitl.exchange(now_us * 1e-6, plant, self.world)
+        k = self._ticks
+        self._ticks = k + 1
+        t = now_us * 1e-6
+        if self.probe is not None:
+            self.probe.poll(t)
+        return self.sitl.exchange(t, plant, self.world, send=k % self.fdm_every == 0)
 
     def metrics(self) -> dict[str, Any]:
         st = self.sitl.stats()
-        return {"sitl_reply_fraction": st.get("reply_fraction"),
-                "sitl_latency_median_s": st.get("latency_median_s"),
-                "sitl_clock_ratio_mean": st.get("clock_ratio_mean")}  # fmt: skip
+        out = {
+            "sitl_reply_fraction": st.get("reply_fraction"),
+            "sitl_latency_median_s": st.get("latency_median_s"),
+            "sitl_send_ratio_p50": st.get("send_ratio_p50"),
+            "sitl_send_ratio_p99": st.get("send_ratio_p99"),
+        }
+        if self.probe is not None:
+            out.update(self.probe.stats())
+            if self.probe.error is not None:
+                out["fc_clock_note"] = self.probe.error
+        return out
 
     def close(self) -> None:
         self.uart.close()
         self.sitl.close()
+        if self.probe is not None:
+            self.probe.close()

@@ -15,8 +15,9 @@ What is modelled
 ----------------
 - **MSP server.** Answers MSP_API_VERSION, FC_VARIANT, FC_VERSION, BOARD_INFO, BOXIDS,
   BOXNAMES, MODE_RANGES, RX_MAP, STATUS, STATUS_EX, RAW_IMU, ATTITUDE, ANALOG, MOTOR, RC with
-  Betaflight's layouts (``protocol.msp`` codecs), in the variant configured (``"4.5"``: API
-  1.46, 26 arming-disable flags; ``"master"``: API 1.49, CalVer version, 30 flags).
+  Betaflight's layouts (``protocol.msp`` codecs), in the variant configured (``"4.4"``: API
+  1.45, 26 flags, MultiWii-scaled accelerometer; ``"4.5"``: API 1.46, 26 arming-disable
+  flags; ``"master"``: API 1.49, CalVer version, 30 flags).
   MSP_SET_RAW_RC is the receiver (RX_MSP): up to 18 channels in raw order, acked with an
   empty reply; more than 18 get ``!``. Every other command gets an error frame ``!`` (a real
   Betaflight knows many more). A reply goes out in the framing of its request (v1, v2, v2 in
@@ -92,9 +93,11 @@ What is modelled
   1000 + 1000·u (µs-like), 0 for motors 5–8.
 
 Telemetry units: MSP_ATTITUDE roll and pitch in 0.1° (pitch positive nose down), yaw whole
-degrees 0–359 (heading = the estimate's ψ); MSP_RAW_IMU acc in 512 LSB/g (2048 sent /4),
-gyro in °/s for 4.5 (``gyroRateDps``) and raw LSB (16.4 per °/s) for master, mag 0;
-MSP_ANALOG from the battery the runner passes to ``step``.
+degrees 0–359 (heading = the estimate's ψ); MSP_RAW_IMU acc as the variant sends it for the
+configured sensor (``acc_1g``: an MPU6000's 2048 per g raw from 4.5, 2048 / 4 = 512 in 4.4;
+SITL's 256 either way), gyro in raw LSB (16.4 per °/s: ``gyroRateDps`` divides by the
+sensor's scale in every version), mag 0 (protocol.msp documents each); MSP_ANALOG from the
+battery the runner passes to ``step`` (0 V with ``battery_sensor`` off, as SITL).
 
 Simplifications against real Betaflight
 ---------------------------------------
@@ -236,7 +239,7 @@ class Variant:
     version_string: str | None  # CalVer builds append it to MSP_FC_VERSION
     arming_flags: tuple[str, ...]  # names of the arming-disable bits (count = len)
     mcu_type_id: int  # BOARD_INFO: 2 = STM32F411 (4.5); master sends 254 (ask MSP2_MCU_INFO)
-    gyro_in_dps: bool  # MSP_RAW_IMU gyro in °/s (4.5) or in raw LSB (master)
+    raw_acc: bool  # MSP_RAW_IMU acc: accADC raw (4.5 and later) or / the MultiWii scale (4.4)
     status_tail: bool  # master's STATUS adds rate/battery profile counts (API 1.48+)
 
     @property
@@ -245,6 +248,16 @@ class Variant:
 
 
 VARIANTS: dict[str, Variant] = {
+    "4.4": Variant(
+        "4.4",
+        (0, 1, 45),
+        (4, 4, 3),
+        None,
+        msp.ARMING_DISABLE_FLAG_NAMES_BY_VERSION["4.4"],
+        2,
+        False,
+        False,
+    ),
     "4.5": Variant(
         "4.5",
         (0, 1, 46),
@@ -262,7 +275,7 @@ VARIANTS: dict[str, Variant] = {
         "2026.12.0-alpha",
         msp.ARMING_DISABLE_FLAG_NAMES_BY_VERSION["2026.12"],
         254,
-        False,
+        True,
         True,
     ),
 }
@@ -306,6 +319,9 @@ class F411Config:
     failsafe_throttle_low_delay_s: float = 10.0  # failsafe_throttle_low_delay 100
     landing_jolt_g: float = 2.0  # touchdown: |acc| at or above this during stage 2
     imu_noise_scale: float = 1.0  # × table 4.1 amplitudes
+    # the accelerometer's acc_1G: 2048 (MPU6000 at ±16 g), 256 (SITL's virtual sensor)
+    acc_1g: int = 2048
+    battery_sensor: bool = True  # False: no voltage divider (SITL): MSP_ANALOG reports 0 V
     attitude_tau_s: float | None = 4.0  # 1 / imu_dcm_kp (0.25 /s, armed)
     angle_every: int = 2  # ticks per angle-loop update (500 Hz)
     attitude_every: int = 10  # ticks per attitude estimate (Betaflight TASK_ATTITUDE, 100 Hz)
@@ -347,6 +363,8 @@ class F411Config:
             if v <= 0 if name in positive else v < 0:
                 kind = "positive" if name in positive else "non-negative"
                 raise ValueError(f"F411 config {name}: must be {kind}, got {v!r}")
+        if self.acc_1g not in (256, 512, 1024, 2048, 4096):
+            raise ValueError(f"F411 config acc_1g: {self.acc_1g!r} is not a sensor scale")
         if not 0.0 <= self.motor_idle < 1.0:
             raise ValueError(f"F411 config motor_idle: {self.motor_idle!r} is not in [0, 1)")
         if not 0.0 < self.small_angle_deg <= 180.0:
@@ -497,6 +515,12 @@ class VirtualF411:
         self.variant = cfg.variant_info
         self.tick_us = tick_us
         self.imu = Mpu6000(seed, cfg.imu_noise_scale, tick_us)
+        # MSP_RAW_IMU acc per chip LSB: the sensor's acc_1G over the chip model's 2048, and up
+        # to 4.4 the MultiWii scale (msp.c: 8 if acc_1G > 2048, 4 if > 1024, 2 if >= 512)
+        a1g = cfg.acc_1g
+        wii = 1 if self.variant.raw_acc else (8 if a1g > 2048 else 4 if a1g > 1024 else
+                                               2 if a1g >= 512 else 1)  # fmt: skip
+        self._acc_out = a1g / Mpu6000.ACC_LSB_PER_G / wii
         est_dt = tick_us * cfg.attitude_every
         est_params = params
         if cfg.attitude_tau_s is not None:
@@ -1029,11 +1053,10 @@ class VirtualF411:
         )
 
     def _raw_imu(self, frame: MspFrame) -> bytes:
-        acc = [round(a / 4) for a in self.imu.acc]  # acc_1G 2048 > 1024: MultiWii scale 4
-        g = self.imu.gyro
-        if self.variant.gyro_in_dps:
-            g = [round(v / Mpu6000.GYRO_LSB_PER_DPS) for v in g]
-        return encode_payload(msp.MSP_RAW_IMU, acc=acc, gyro=list(g), mag=[0, 0, 0])
+        # accADC at the configured sensor's acc_1G, then (up to 4.4) / the MultiWii scale;
+        # the gyro as gyroRateDps(): raw LSB in every version (protocol.msp, MSP_RAW_IMU)
+        acc = [round(a * self._acc_out) for a in self.imu.acc]
+        return encode_payload(msp.MSP_RAW_IMU, acc=acc, gyro=list(self.imu.gyro), mag=[0, 0, 0])
 
     def _attitude(self, frame: MspFrame) -> bytes:
         roll, pitch, yaw = self.attitude
@@ -1046,7 +1069,7 @@ class VirtualF411:
         )
 
     def _analog(self, frame: MspFrame) -> bytes:
-        volts, amps, mah = self._battery
+        volts, amps, mah = self._battery if self.config.battery_sensor else (0.0, 0.0, 0.0)
 
         def clamp(x: float, lo: int, hi: int) -> int:
             v = round(x) if math.isfinite(x) else 0

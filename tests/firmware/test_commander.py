@@ -14,6 +14,7 @@ from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, 
 
 from firmware_ref import fixed as fx
 from firmware_ref.commander import (
+    BATTERY_UNMONITORED,
     FLEET_RESULT,
     FLIGHT_FAULTS,
     FLYING_MODES,
@@ -381,6 +382,34 @@ def test_unjudged_health_bits_do_not_refuse():
     r.st.health = H["SCHEDULER_OVERRUN"] | H["IMPACT_DETECTED"]
     r.tick()
     assert r.c.arm() is Result.ACCEPTED and r.c.takeoff() is Result.ACCEPTED
+
+
+def test_a_battery_without_a_sensor_arms_and_says_so_and_none_read_yet_is_busy():
+    """0 V from the FC (SITL, an F411 without a divider) is "not monitored", not empty: the
+    drone arms, the health flags say BATTERY_UNMONITORED and no battery failsafe fires. No
+    reading yet answers BUSY (starting up); a real low voltage still refuses."""
+    r = rig_in("DISARMED")
+    r.st.battery_v = 0
+    r.tick()
+    assert r.c.arm() is Result.BUSY and r.c.mode is Mode.DISARMED
+    r.st.battery_v = BATTERY_UNMONITORED
+    r.tick()
+    assert r.c.faults == H["BATTERY_UNMONITORED"]
+    assert r.c.arm() is Result.ACCEPTED and r.c.takeoff(2.0) is Result.ACCEPTED
+    r.tick(300)
+    assert r.c.failsafe is Failsafe.NONE and r.c.mode is not Mode.FAILSAFE
+    r = rig_in("DISARMED")
+    r.st.battery_v = Q(6.0)  # a 2S pack at 3.0 V a cell
+    r.tick()
+    assert r.c.arm() is Result.BATTERY_LOW and r.c.detail == 6000
+    assert not r.c.faults & H["BATTERY_UNMONITORED"]
+
+
+def test_batt_source_none_ignores_the_voltage():
+    r = Rig(Params({"batt.source": 0}))
+    r.st.battery_v = Q(6.0)
+    r.tick()
+    assert r.c.faults == H["BATTERY_UNMONITORED"] and r.c.arm() is Result.ACCEPTED
 
 
 def test_battery_low_refuses_arm_and_takeoff_at_once():
@@ -1049,7 +1078,7 @@ def _random_state(st_: State, rnd: random.Random) -> None:
         st_.vel_n = st_.vel_e = st_.vel_d = rnd.choice([0, 0, Q(0.05), Q(-0.5), Q(3)])
         st_.thrust = rnd.choice([0, HOVER, Q(0.1)])
     if rnd.random() < 0.1:
-        st_.battery_v = Q(rnd.choice([8.0, 8.0, 6.7, 6.3, 0.0, 30000.0]))
+        st_.battery_v = rnd.choice([Q(8.0), Q(8.0), Q(6.7), Q(6.3), 0, BATTERY_UNMONITORED])
     if rnd.random() < 0.1:
         st_.gnss_ok = rnd.choice([0, 1, 1])
     if rnd.random() < 0.1:

@@ -6,7 +6,8 @@ import math
 import pytest
 
 from firmware_ref import fixed as fx
-from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, MspFcLink
+from firmware_ref.commander import BATTERY_UNMONITORED
+from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_IMU_SCALE, FC_LINK_LOST, MspFcLink
 from firmware_ref.firmware import FcCommand, Sensors
 from firmware_ref.params import Params
 from protocol import msp
@@ -24,7 +25,7 @@ RANGES = [
 class ScriptedFc:
     """Answers every request at once (no processing-rate model: that is the virtual F411's)."""
 
-    def __init__(self, uart, rcmap=(0, 1, 3, 2, 4, 5, 6, 7), silent=()):
+    def __init__(self, uart, rcmap=(0, 1, 3, 2, 4, 5, 6, 7), silent=(), api=(1, 46)):
         self.uart = uart
         self.parser = msp.MspParser.for_flight_controller()
         self.rcmap = list(rcmap)
@@ -35,7 +36,9 @@ class ScriptedFc:
         self.rc: list[int] | None = None
         self.requests: list[int] = []
         self.attitude = (0, 0, 0)
-        self.acc = (0, 0, 512)
+        self.acc = (0, 0, 2048)  # 4.5 and later: an MPU6000's raw accADC, 2048 per g
+        self.api = api
+        self.battery_cv = 784  # 0.01 V
 
     def status(self):
         modes = (1 << BOXIDS.index(0) if self.armed else 0) | 1 << BOXIDS.index(1)
@@ -53,7 +56,10 @@ class ScriptedFc:
                 continue
             payload = {
                 msp.MSP_API_VERSION: lambda: msp.encode_payload(
-                    "MSP_API_VERSION", mspProtocolVersion=0, apiVersionMajor=1, apiVersionMinor=46
+                    "MSP_API_VERSION",
+                    mspProtocolVersion=0,
+                    apiVersionMajor=self.api[0],
+                    apiVersionMinor=self.api[1],
                 ),
                 msp.MSP_FC_VARIANT: lambda: b"BTFL",
                 msp.MSP_BOXIDS: lambda: bytes(BOXIDS),
@@ -73,11 +79,11 @@ class ScriptedFc:
                 ),
                 msp.MSP_ANALOG: lambda: msp.encode_payload(
                     "MSP_ANALOG",
-                    legacyBatteryVoltage=78,
+                    legacyBatteryVoltage=self.battery_cv // 10,
                     mAhDrawn=12,
                     rssi=0,
                     amperage=150,
-                    batteryVoltage=784,
+                    batteryVoltage=self.battery_cv,
                 ),
             }
             if f.cmd == msp.MSP_SET_RAW_RC:
@@ -121,7 +127,9 @@ def test_identification_learns_the_fc_then_sends_rc():
     assert link.angle_mode and not link.armed
     # disarmed: sticks centred, throttle low, ARM off, ANGLE in its range's middle (1500)
     assert fc.rc == [1500, 1500, 1500, 1000, 1000, 1500, 1000, 1000]
-    assert link.faults(300_000) == 0
+    assert link.faults(300_000) == FC_IMU_SCALE  # the accelerometer's scale: not yet
+    t = fly(clock, link, fc, m, cmd, 1.0, t0=301_000)
+    assert link.acc_lsb_per_g == 2048 and link.faults(t) == 0
 
 
 def test_a_missing_reply_is_resent_and_the_fc_remembered_unsupported():
@@ -162,7 +170,6 @@ def test_sticks_follow_the_setpoints_in_the_fcs_channel_order():
 def test_attitude_imu_and_battery_come_back_in_the_firmwares_units():
     _p, clock, link, fc, m = make()
     fc.attitude = (200, -150, 90)  # roll 20.0° right, pitch 15.0° nose up (MSP: + is down)
-    fc.acc = (0, 0, 512)
     cmd = FcCommand()
     fly(clock, link, fc, m, cmd, 1.0)
     assert fx.to_float(link.attitude.roll) == pytest.approx(math.radians(20.0), abs=1e-4)
@@ -173,10 +180,11 @@ def test_attitude_imu_and_battery_come_back_in_the_firmwares_units():
 
 def test_arming_waits_for_the_fc_and_cycles_the_switch_latch():
     _p, clock, link, fc, m = make()
+    t = fly(clock, link, fc, m, FcCommand(), 1.0)  # identified, the scale learned at rest
     cmd = FcCommand()
     cmd.armed = 1
     fc.flags = 1 << 9  # BOOTGRACE
-    t = fly(clock, link, fc, m, cmd, 0.5)
+    t = fly(clock, link, fc, m, cmd, 0.5, t0=t + 1000)
     assert fc.rc[4] == 1000  # held low: the FC would refuse and latch
     assert link.faults(t) & FC_ARMING_BLOCKED == 0
     fc.flags = 1 << 25  # only the ARM_SWITCH latch (4.5: bit 25 of 26)
@@ -194,7 +202,7 @@ def test_arming_waits_for_the_fc_and_cycles_the_switch_latch():
 
 def test_a_silent_fc_raises_fc_link_lost():
     _p, clock, link, fc, m = make()
-    t = fly(clock, link, fc, m, FcCommand(), 0.3)
+    t = fly(clock, link, fc, m, FcCommand(), 1.0)
     assert link.faults(t) == 0
     fc.silent = set(range(256))
     t = fly(clock, link, fc, m, FcCommand(), 0.6, t0=t + 1000)
@@ -231,3 +239,61 @@ def test_a_faster_fc_serial_task_buys_more_polls_up_to_what_the_line_carries():
     assert 250 < fast.budget().polls_per_s < 350
     assert fast.budget().line_load == pytest.approx(0.5)
     assert faster_line.budget().polls_per_s == pytest.approx(350.0)
+
+
+# -- the accelerometer's scale, learned at rest -------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("api", "acc_z", "learned"),
+    [
+        ((1, 45), 512, 512),  # Betaflight 4.4, MPU6000: accADC / 4
+        ((1, 46), 2048, 2048),  # 4.5, MPU6000: raw accADC
+        ((1, 49), 256, 256),  # master SITL: 256 per g
+        ((1, 45), 256, 256),  # 4.4 SITL (acc_1G 256: scale 1)
+        ((1, 46), 4096, 4096),  # a sensor at ±8 g
+    ],
+)
+def test_the_scale_is_learned_from_the_version_and_1_g_at_rest(api, acc_z, learned):
+    _p, clock, link, fc, m = make(api=api)
+    fc.acc = (round(0.02 * acc_z), -round(0.01 * acc_z), acc_z)  # standing a little tilted
+    before = fly(clock, link, fc, m, FcCommand(), 0.45)
+    assert link.faults(before) & FC_IMU_SCALE
+    # before it is known the specific force is passed on as 1 g, whatever the scale
+    assert fx.to_float(m.az) == pytest.approx(-9.81, abs=5e-3)
+    t = fly(clock, link, fc, m, FcCommand(), 1.0, t0=before + 1000)
+    assert link.acc_lsb_per_g == learned and not link.faults(t) & FC_IMU_SCALE
+    ax, ay, az = fc.acc  # FLU: the firmware's FRD flips y and z
+    assert fx.to_float(m.ax) == pytest.approx(ax / learned * 9.81, abs=1e-4)
+    assert fx.to_float(m.ay) == pytest.approx(-ay / learned * 9.81, abs=1e-4)
+    assert fx.to_float(m.az) == pytest.approx(-az / learned * 9.81, abs=1e-4)
+
+
+def test_a_1_g_that_matches_no_scale_is_a_fault_and_moving_readings_do_not_count():
+    _p, clock, link, fc, m = make(api=(1, 45))  # 4.4: 512 or 256 per g
+    fc.acc = (0, 0, 2048)  # what a 4.5 sends: not a 4.4 scale
+    t = fly(clock, link, fc, m, FcCommand(), 2.0)
+    assert link.acc_lsb_per_g is None and link.rest_lsb == 2048
+    assert link.faults(t) & FC_IMU_SCALE  # a pre-arm fault: the commander refuses to arm
+    _p, clock, link, fc, m = make()
+    t = 0
+    for k in range(40):  # shaken: no two readings alike
+        fc.acc = (0, 0, 2048 + (300 if k % 2 else -300))
+        t = fly(clock, link, fc, m, FcCommand(), 0.1, t0=t + 1000)
+    assert link.acc_lsb_per_g is None and link.rest_lsb is None
+    fc.acc = (0, 0, 2048)
+    t = fly(clock, link, fc, m, FcCommand(), 1.0, t0=t + 1000)
+    assert link.acc_lsb_per_g == 2048
+
+
+def test_a_fixed_scale_is_still_checked_at_rest():
+    _p, clock, link, fc, m = make({"fc.acc_lsb_per_g": 512})
+    t = fly(clock, link, fc, m, FcCommand(), 2.0)  # the FC sends 2048 per g
+    assert link.acc_lsb_per_g is None and link.faults(t) & FC_IMU_SCALE
+
+
+def test_0_v_from_the_fc_is_no_sensor_not_an_empty_battery():
+    _p, clock, link, fc, m = make()
+    fc.battery_cv = 0
+    fly(clock, link, fc, m, FcCommand(), 1.0)
+    assert m.battery_v == link.battery_v == BATTERY_UNMONITORED

@@ -7,6 +7,7 @@ description, as the fake peer's "FC view"), the QUADX motor order and mixer, the
 
 from __future__ import annotations
 
+import itertools
 import math
 import socket
 import struct
@@ -534,10 +535,27 @@ def test_wait_pacing_sleeps_until_the_schedule(sink):
         ft.now += 0.0005  # the caller was slow; the next is due at 10.003
         assert link.send_fdm(0.002, PKT)
         assert ft.now == pytest.approx(10.003)
-        ft.now += 0.0012  # overshoot: 10.0042; min interval keeps the next off until 10.005
+        ft.now += 0.0012  # overshoot: 10.0042; the next is kept 0.9 × Δsim away: 10.0051
         assert link.send_fdm(0.003, PKT) and ft.now == pytest.approx(10.0042)
-        assert link.send_fdm(0.004, PKT) and ft.now == pytest.approx(10.005)
+        assert link.send_fdm(0.004, PKT) and ft.now == pytest.approx(10.0051)
         assert link.counters.fdm_sent == 5 and link.counters.skipped == 0
+
+
+def test_a_late_packet_is_not_followed_by_a_bunch(sink):
+    """Every pair of packets leaves at least min_gap_ratio × its Δsim apart: after a late one
+    the schedule is caught up at most at 1/0.9 of real time, never in a burst."""
+    link, ft = fake_link(sink, min_interval_s=0.0, trail_s=0.0, max_lag_s=0.02)
+    with link:
+        link.send_fdm(0.0, PKT)
+        ft.now += 0.010  # 10 ms late for the 2 ms packet (under max_lag: no re-anchor)
+        walls = []
+        for k in range(1, 70):  # 0.2 ms caught up per packet: 50 packets for the 10 ms
+            link.send_fdm(k * 0.002, PKT)
+            walls.append(ft.now)
+        gaps = [b - a for a, b in itertools.pairwise(walls)]
+        assert min(gaps) == pytest.approx(0.0018)  # 0.9 × 2 ms while catching up
+        assert gaps[-1] == pytest.approx(0.002)  # back on the schedule
+        assert link.stats()["send_ratio_p99"] == pytest.approx(1 / 0.9)
 
 
 def test_skip_pacing_refuses_early_packets(sink):

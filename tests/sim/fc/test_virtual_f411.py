@@ -212,22 +212,40 @@ def test_v2_requests_get_v2_replies_and_unknown_commands_an_error():
 # -- telemetry ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("variant", ["4.5", "master"])
-def test_raw_imu_axes_and_units(variant):
-    b = Bench(variant=variant, **QUIET)
+@pytest.mark.parametrize(
+    ("variant", "acc_1g", "per_g"),
+    [
+        ("4.4", 2048, 512),  # MPU6000 in 4.4: accADC / 4 (the MultiWii scale)
+        ("4.5", 2048, 2048),  # from 4.5: the raw accADC
+        ("master", 2048, 2048),
+        ("4.4", 256, 256),  # SITL's sensor: 256 per g in every version
+        ("master", 256, 256),
+    ],
+)
+def test_raw_imu_axes_and_units(variant, acc_1g, per_g):
+    b = Bench(variant=variant, acc_1g=acc_1g, **QUIET)
     b.rates = (1.0, -0.5, 0.25)  # rad/s FRD
     b.force = (1.0, -1.5, -G)
     b.run(0.02)  # past the 3 ms / 6 ms delays
     f = b.ask(msp.MSP_RAW_IMU).fields
-    # contract: acc_bf = (f_x, −f_y, −f_z)·512/9.80665; gyro (p, −q, −r) in °/s (FLU)
-    acc = [v * 512 / 9.80665 for v in (1.0, 1.5, G)]
-    assert all(abs(a - e) <= 1 for a, e in zip(f["acc"], acc, strict=True))
+    # contract: acc_bf = (f_x, −f_y, −f_z)·per_g/9.80665; gyro (p, −q, −r) in raw LSB (FLU)
+    acc = [v * per_g / 9.80665 for v in (1.0, 1.5, G)]
+    assert all(abs(a - e) <= 1 for a, e in zip(f["acc"], acc, strict=True)), f["acc"]
     dps = [math.degrees(v) for v in (1.0, 0.5, -0.25)]
-    if variant == "4.5":
-        assert f["gyro"] == [round(v) for v in dps]  # 57, 29, −14 °/s
-    else:  # master sends the raw LSB: 16.4 per °/s (939.7 at 1 rad/s)
-        assert f["gyro"] == [round(v * 16.4) for v in dps]
+    # gyroRateDps() divides by the sensor's scale in every version: 16.4 per °/s
+    assert f["gyro"] == [round(v * 16.4) for v in dps]  # 940, 470, −235
     assert f["mag"] == [0, 0, 0]
+
+
+def test_a_4_5_frame_from_an_mpu6000_decodes_to_si():
+    """Betaflight 4.5's MSP_RAW_IMU of an MPU6000 (2048 LSB/g, 16.4 LSB/(°/s)), built by hand
+    from msp.c's layout, decoded by protocol.msp into the values an FC link turns into SI."""
+    payload = struct.pack("<9h", 205, -410, 2048, 940, -470, 235, 0, 0, 0)
+    f = msp.decode_payload(msp.MSP_RAW_IMU, payload, msp.DIR_REPLY)
+    acc_si = [v / 2048 * 9.80665 for v in f["acc"]]
+    gyro_si = [math.radians(v / 16.384) for v in f["gyro"]]
+    assert acc_si == pytest.approx([0.981, -1.963, 9.80665], abs=2e-3)
+    assert gyro_si == pytest.approx([1.0013, -0.5007, 0.2503], abs=1e-3)  # FLU rad/s
 
 
 def test_attitude_reports_the_estimate_in_betaflight_units():
@@ -624,7 +642,8 @@ def test_every_request_gets_one_answer_in_its_framing(reqs):
 
 def test_config_errors_name_the_value():
     for bad, word in (
-        ({"variant": "4.4"}, "variant"),
+        ({"variant": "4.3"}, "variant"),
+        ({"acc_1g": 300}, "acc_1g"),
         ({"msp_rate_hz": 0}, "msp_rate_hz"),
         ({"rcmap": (0, 1, 2, 3, 4, 5, 6, 6)}, "rcmap"),
         ({"mode_ranges": ((0, 0, 1700, 1710),)}, "mode_ranges"),
@@ -647,7 +666,7 @@ def test_config_errors_name_the_value():
 # (pre-optimisation) implementation of VirtualF411.step. The plant, firmware_ref's PIDs,
 # estimator and mixer, and protocol.msp feed into it too: when one of them changes on
 # purpose, check the flight still passes the other tests here, then record the new value.
-CLOSED_LOOP_DIGEST = "47bf522ae36a7b9ab8e9dea3fbfef2e4"  # attitude estimate at 100 Hz
+CLOSED_LOOP_DIGEST = "dcd8305fc3361a8bf918287907d24bd7"  # 4.5 sends the raw accADC (2048/g)
 
 
 def closed_loop_digest():
