@@ -6,7 +6,8 @@ protocols.md`` §1.5–§1.6 (RX_MSP, arming, flag tables), §3 (framing, layout
 request budget, the throttle curve).
 
 Start-up (``identify``): one request at a time, each answered before the next, resent after
-``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS, MSP_MODE_RANGES,
+``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS (page by page while a page
+comes back full: 32 boxes each), MSP_MODE_RANGES,
 MSP_RX_MAP, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and range of
 ARM and ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
 flag count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC.
@@ -78,6 +79,8 @@ FAULT_BITS = FC_LINK_LOST | FC_ARMING_BLOCKED | FC_IMU_SCALE
 
 BOX_ARM = 0  # permanent box ids (msp_box.c)
 BOX_ANGLE = 1
+BOXES_PER_PAGE = 32  # MSP_BOXIDS answers a page of at most 32 boxes (serializeBoxReply)
+MAX_BOX_PAGES = 8
 
 IDENTIFY = (
     msp.MSP_API_VERSION,
@@ -268,6 +271,7 @@ class MspFcLink:
         # link state
         self.identified = False
         self._step = 0  # index into IDENTIFY
+        self._box_page = 0  # the MSP_BOXIDS page asked for
         self._outstanding: dict[int, int] = {}  # cmd → time sent (µs)
         self._credit = 0.0
         self._poll_i = 0
@@ -371,7 +375,11 @@ class MspFcLink:
         elif cmd == msp.MSP_FC_VARIANT:
             self.variant = f["flightControllerIdentifier"]
         elif cmd == msp.MSP_BOXIDS:
-            self.box_ids = list(f["permanentIds"])
+            ids = list(f["permanentIds"])
+            self.box_ids = ids if self._box_page == 0 else self.box_ids + ids
+            if len(ids) == BOXES_PER_PAGE and self._box_page + 1 < MAX_BOX_PAGES:
+                self._box_page += 1  # a full page: the FC may have more
+                return
         elif cmd == msp.MSP_MODE_RANGES:
             self.mode_ranges = [dict(r) for r in f["modeRanges"]]
             self._aux_arm, self._aux_angle = _aux_channels(self.mode_ranges)
@@ -426,7 +434,8 @@ class MspFcLink:
         if not self.identified:
             want = IDENTIFY[self._step]
             if want not in self._outstanding:
-                self._request(now_us, want)
+                page = bytes((self._box_page,)) if want == msp.MSP_BOXIDS else b""
+                self._request(now_us, want, page)
             return
         self._track_arming(now_us, cmd)
         self.uart.write(msp.encode_request(msp.MSP_SET_RAW_RC, self.rc_payload(cmd)))
@@ -436,8 +445,8 @@ class MspFcLink:
             self._credit -= 1.0
             self._request(now_us, self._next_poll(cmd))
 
-    def _request(self, now_us: int, cmd: int) -> None:
-        self.uart.write(msp.encode_request(cmd))
+    def _request(self, now_us: int, cmd: int, payload: bytes = b"") -> None:
+        self.uart.write(msp.encode_request(cmd, payload))
         self._outstanding[cmd] = now_us
         self.stats["polls_sent"] += 1
 

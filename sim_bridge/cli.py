@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
         "or URL, e.g. msp:/dev/ttyACM0; a real-time bench run)",
     )  # fmt: skip
     sil.add_argument(
+        "--fc-variant", default=None, metavar="BUILD", choices=_fc_builds(),
+        help="--fc virtual / virtual-mavlink: the F411's firmware and sensors: "
+        f"{', '.join(_fc_builds())} (default 4.5; master-sitl answers as a stock SITL: "
+        "256 LSB/g, no battery sensor)",
+    )  # fmt: skip
+    sil.add_argument(
         "--fc-pty", action="store_true",
         help="put the virtual F411 behind a real pseudo-terminal (its path is printed); the "
         "firmware opens it by path through pyserial",
@@ -98,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         "corequad-gs to command (its serial side is printed; see --serial, --key)",
     )  # fmt: skip
     sil.add_argument(
-        "--serial", default="pty", metavar="LINK",
+        "--serial", default=None, metavar="LINK",
         help="--fleet: the ground relay's USB serial: pty (default) or "
         "tcp-listen://127.0.0.1:PORT (for pyserial's socket://127.0.0.1:PORT)",
     )  # fmt: skip
@@ -110,12 +116,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="--fleet: run the drones with the published insecure key (no --key)",
     )  # fmt: skip
     sil.add_argument(
-        "--air-loss", type=float, default=0.0, metavar="P",
+        "--air-loss", type=float, default=None, metavar="P",
         help="--fleet: the air's packet loss probability (default 0)",
     )  # fmt: skip
     sil.add_argument(
-        "--sitl-host", default="127.0.0.1", metavar="HOST",
+        "--sitl-host", default=None, metavar="HOST",
         help="--fc betaflight-sitl: where SITL runs (default 127.0.0.1)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--sitl", metavar="PATH",
+        help="--fc betaflight-sitl: start this SITL binary (obj/main/betaflight_SITL.elf), "
+        "provisioned for corequad, in a private network namespace with this run, and stop it "
+        "after (see docs/betaflight-sitl.md)",
+    )  # fmt: skip
+    sil.add_argument(
+        "--sitl-dir", metavar="DIR",
+        help="--sitl: SITL's working directory, its eeprom.bin kept (default: a fresh one)",
     )  # fmt: skip
     sil.add_argument(
         "--record", metavar="LOG",
@@ -125,14 +141,14 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument(
         "--fault", action="append", default=[], metavar="SPEC",
         help="inject a fault, e.g. gps:off@30, baro:stuck@20, baro:glitch=+5m@20, "
-        "i2c:nack@12-12.5, uart:gps:garbage=0.01, fc:silent@40, motor3:out@25; repeatable",
+        "i2c:nack@12-12.5, uart:gps:garbage=0.01@0, fc:silent@40, motor3:out@25; repeatable",
     )  # fmt: skip
     sil.add_argument(
         "--realtime", action="store_true",
         help="pace the 1 kHz ticks against the wall clock and report the tick jitter",
     )  # fmt: skip
     sil.add_argument(
-        "--speed", type=_positive_float, default=2.0, metavar="V",
+        "--speed", type=_positive_float, default=None, metavar="V",
         help="wall scenario: approach speed in m/s (default 2)",
     )  # fmt: skip
     sil.add_argument(
@@ -152,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     sil.add_argument("--no-plot", action="store_true", help="write no plot")
     sil.add_argument("--out", metavar="DIR", help="write series.csv, metrics.json, contacts.json")
     sil.add_argument("--json", action="store_true", help="print one JSON object of the metrics")
-    sil.set_defaults(func=cmd_sil)
+    sil.set_defaults(func=cmd_sil, parser=sil)
 
     _add_sweep(sub)
     _add_fit(sub)
@@ -615,21 +631,89 @@ def _assignment(text: str) -> tuple[str, object]:
     return name.strip(), value
 
 
-def cmd_sil(args: argparse.Namespace) -> int:
-    from pathlib import Path
+def _fc_builds() -> tuple[str, ...]:
+    from sim_bridge.fc.virtual_f411 import BUILDS
 
+    return tuple(BUILDS)
+
+
+def _check_sil_options(args: argparse.Namespace) -> None:
+    """Refuse options that would do nothing here (exit 2)."""
+    error = args.parser.error
+    fleet_only = [name for name, v in (("--serial", args.serial), ("--key", args.key),
+                  ("--insecure", args.insecure or None), ("--air-loss", args.air_loss))
+                  if v is not None]  # fmt: skip
+    if args.fleet is None and fleet_only:
+        error(f"{fleet_only[0]} applies to --fleet N only")
+    if args.speed is not None and args.scenario != "wall":
+        error(f"--speed applies to the wall scenario only, not {args.scenario}")
+    for name, value in (("--sitl-host", args.sitl_host), ("--sitl", args.sitl)):
+        if value is not None and args.fc != "betaflight-sitl":
+            error(f"{name} applies to --fc betaflight-sitl only")
+    if args.sitl_dir is not None and args.sitl is None:
+        error("--sitl-dir applies to --sitl PATH only")
+    if args.sitl is not None and args.sitl_host not in (None, "127.0.0.1"):
+        error("--sitl starts SITL here: --sitl-host must be 127.0.0.1")
+    if args.fc_pty and args.fc != "virtual":
+        error("--fc-pty applies to --fc virtual only")
+    if args.fc_variant is not None and args.fc not in ("virtual", "virtual-mavlink"):
+        error("--fc-variant applies to --fc virtual and virtual-mavlink only")
+    if args.fleet is not None:
+        lockstep = [name for name, v in (("--record", args.record), ("--out", args.out),
+                    ("--fault", args.fault or None), ("--plot", args.plot))
+                    if v is not None]  # fmt: skip
+        if lockstep:
+            error(f"{lockstep[0]} does not apply to --fleet N")
+
+
+def _writable(path: str, what: str) -> None:
+    """A file can be written at ``path`` (its folder exists and takes files), or JobError
+    now, before a flight whose result it would lose."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise JobError(f"cannot write {what} {path}: no folder {folder}")
+    if not os.access(folder, os.W_OK):
+        raise JobError(f"cannot write {what} {path}: {folder} is not writable")
+
+
+def cmd_sil(args: argparse.Namespace) -> int:
+    _check_sil_options(args)
     if args.fleet is not None:
         return _sil_fleet(args)
+    if args.sitl is not None:
+        return _sil_with_sitl(args)
+    return _sil(args)
+
+
+def _sil_with_sitl(args: argparse.Namespace) -> int:
+    """``--sitl PATH``: this run again inside a private network, with SITL started there."""
+    from sim_bridge.runs import sitl
+
+    try:
+        if os.environ.get(sitl.IN_NAMESPACE_ENV) != "1":
+            return sitl.reexec_in_private_network(args.argv)
+        with sitl.running_sitl(args.sitl, args.sitl_dir):
+            return _sil(args)
+    except sitl.SitlError as exc:
+        raise JobError(str(exc)) from None
+
+
+def _sil(args: argparse.Namespace) -> int:
+    from pathlib import Path
 
     from sim_bridge.runs.sil import SilConfig, run
 
+    plot = None if args.no_plot else args.plot or f"sil-{args.scenario}.png"
+    for path, what in ((plot, "the plot"), (args.record, "the log")):
+        if path is not None:
+            _writable(path, what)
     config = SilConfig(
         scenario=args.scenario,
         seed=args.seed,
         duration_s=args.duration,
         sensors=args.sensors,
         fc=args.fc,
-        speed=args.speed,
+        speed=2.0 if args.speed is None else args.speed,
         noise_scale=args.noise_scale,
         overrides=dict(args.set),
         contact_set=args.contact_set,
@@ -638,7 +722,8 @@ def cmd_sil(args: argparse.Namespace) -> int:
         faults=list(args.fault),
         realtime=args.realtime,
         fc_pty=args.fc_pty,
-        sitl_host=args.sitl_host,
+        fc_variant=args.fc_variant or "4.5",
+        sitl_host=args.sitl_host or "127.0.0.1",
         announce=lambda line: print(line, file=sys.stderr, flush=True),
     )
     try:
@@ -650,24 +735,31 @@ def cmd_sil(args: argparse.Namespace) -> int:
                 "ran away, typically after the drone lost control and tumbled"
             ) from None
         raise JobError(str(exc)) from None
+    except OSError as exc:  # a link that cannot be opened, a log that cannot be written
+        raise JobError(str(exc)) from None
     written = []
     try:
-        if not args.no_plot:
+        if plot is not None:
             from sim_bridge.studies.plots import plot_run
 
-            written.append(plot_run(result, Path(args.plot or f"sil-{args.scenario}.png")))
+            written.append(plot_run(result, Path(plot)))
         if args.out:
             written += result.write(Path(args.out))
     except OSError as exc:
         raise JobError(f"cannot write: {exc}") from None
     if args.json:
         print(json.dumps(result.to_json(), separators=(",", ":")))
-        return 0
-    print("\n".join(result.report_lines()))
-    if args.record:
-        written.append(Path(args.record))
-    for path in written:
-        print(f"wrote {path}")
+    else:
+        print("\n".join(result.report_lines()))
+        if args.record:
+            written.append(Path(args.record))
+        for path in written:
+            print(f"wrote {path}")
+    if result.interrupted:
+        print(f"{PROG}: interrupted at {result.metrics['sim_time_s']} s", file=sys.stderr)
+        return 130
+    if result.failure is not None:
+        raise JobError(result.failure)
     return 0
 
 
@@ -686,11 +778,12 @@ def _sil_fleet(args: argparse.Namespace) -> int:
                 key = parse_key_file(f.read())
         except (OSError, ValueError) as exc:
             raise JobError(f"fleet key {args.key}: {exc}") from None
-    if not 0.0 <= args.air_loss <= 1.0:
-        raise JobError(f"--air-loss {args.air_loss}: a probability in [0, 1]")
+    air_loss = 0.0 if args.air_loss is None else args.air_loss
+    if not 0.0 <= air_loss <= 1.0:
+        raise JobError(f"--air-loss {air_loss}: a probability in [0, 1]")
     # the scenario gives the shared world its obstacles (demo, wall: the wall at X = 10 m)
-    config = FleetConfig(drones=args.fleet, seed=args.seed, serial=args.serial, key=key,
-                         loss=args.air_loss, overrides=dict(args.set),
+    config = FleetConfig(drones=args.fleet, seed=args.seed, serial=args.serial or "pty",
+                         key=key, loss=air_loss, overrides=dict(args.set),
                          world=args.scenario)  # fmt: skip
     try:
         sim = FleetSil(config, announce=lambda line: print(line, flush=True))
@@ -878,6 +971,7 @@ def _replay_gps_raw(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # a job may run itself again
     try:
         return args.func(args)
     except JobError as exc:

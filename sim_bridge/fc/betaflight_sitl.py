@@ -763,22 +763,29 @@ class SitlFc:
     (sim time trailing wall time by ``trail_s``); see docs/betaflight-sitl.md.
 
     ``ports`` are :class:`BetaflightSitl`'s options, plus ``fdm_every`` (runner ticks per
-    state packet, default 2: 500 Hz at the 1 kHz tick) and ``probe_port`` (the second MSP
-    port :class:`FcClockProbe` reads SITL's clock on; default TCP 5760 + 2, None: none). SITL
+    state packet, default 2: 500 Hz at the 1 kHz tick), ``probe_port`` (the second MSP
+    port :class:`FcClockProbe` reads SITL's clock on; default TCP 5760 + 2, None: none) and
+    ``warmup_s``: with ``plant`` given, SITL is fed the plant at rest this long before the
+    run's t = 0 (default ``BOOT_GRACE_S`` + 0.5: Betaflight refuses to arm for its first 5 s
+    of FC time, and the scenario's t = 0 is taken as well after power-on, as for the
+    virtual F411; 0 for a SITL that has been running). SITL
     takes the rate of its clock from each pair of packets and the error of one interval
     weighs in squared, so fewer packets keep its clock closer: at 1 kHz a receive jitter of
     0.1 ms makes it run about 1 % fast, at 500 Hz a quarter of that."""
 
     protocol = "msp"
     measures_imu = True
-    realtime = False  # the bridge paces; a second pacer would only see its trail as lateness
+    realtime = True
+    paces = True  # the bridge paces: a second pacer would only see its trail as lateness
 
-    def __init__(self, params: Params, host: str, world: World, ports: dict[str, Any]) -> None:
+    def __init__(self, params: Params, host: str, world: World, ports: dict[str, Any],
+                 plant: Plant | None = None) -> None:  # fmt: skip
         from sim_bridge.links import open_link
 
         options = dict(ports)
         self.fdm_every = int(options.pop("fdm_every", 2))
         probe_port = options.pop("probe_port", TCP_BASE_PORT + PROBE_UART)
+        warmup_s = float(options.pop("warmup_s", BOOT_GRACE_S + 0.5))
         if self.fdm_every < 1:
             raise ValueError(f"fdm_every {self.fdm_every!r}: at least one tick per packet")
         self.sitl = BetaflightSitl(host, **options)
@@ -793,6 +800,16 @@ class SitlFc:
                 "is SITL running? see docs/betaflight-sitl.md"
             ) from None
         self.probe = None if probe_port is None else FcClockProbe(host, probe_port)
+        if plant is not None and warmup_s > 0:
+            self._warm_up(plant, warmup_s)
+
+    def _warm_up(self, plant: Plant, seconds: float) -> None:
+        """The plant at rest for ``seconds`` before t = 0, at the packets' pace."""
+        period = self.fdm_every * 1e-3
+        n = round(seconds / period)
+        for k in range(n, 0, -1):
+            self.sitl.exchange(-k * period, plant, self.world)
+        self.sitl.poll_motors()
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
         k = self._ticks

@@ -25,6 +25,7 @@ class ExternalFc:
 
     measures_imu = True
     realtime = True
+    paces = False
 
     def __init__(self, params: Params, spec: str) -> None:
         protocol, _, url = spec.partition(":")

@@ -72,6 +72,7 @@ class InlineFc:
     protocol = "msp"  # not used: nothing crosses a link
     measures_imu = False
     realtime = False
+    paces = False
 
     def __init__(self, params: Params, tick_us: int = 1000) -> None:
         self.fc = InlineFlightController(params, tick_us)

@@ -12,9 +12,10 @@ tick::
 ``uart`` is the firmware's end of the FC link (None when the loops run inline and the
 firmware's ``FcCommand`` is handed over directly). ``measures_imu``: the FC measures the IMU
 itself (the runner then gives the firmware no IMU model). ``realtime``: the FC lives on the
-wall clock, so the runner must pace its ticks. ``protocol`` names what the firmware speaks
-on ``uart``. The MAVLink HIL bridge (``sim_bridge.fc.hil``) flies the plant without the
-ESP32 in the loop and so has no place behind this interface.
+wall clock, so the run is in real time; ``paces``: its ``pwm`` itself holds the runner's
+loop to the wall clock (else the runner paces its ticks). ``protocol`` names what the
+firmware speaks on ``uart``. The MAVLink HIL bridge (``sim_bridge.fc.hil``) flies the plant
+without the ESP32 in the loop and so has no place behind this interface.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class FlightController(Protocol):
     protocol: str  # "msp" or "mavlink": what the firmware's FC link speaks on ``uart``
     measures_imu: bool
     realtime: bool
+    paces: bool
 
     def pwm(
         self,

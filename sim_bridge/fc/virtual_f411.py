@@ -162,6 +162,7 @@ from sim_bridge.fc.motor_order import thesis_to_betaflight
 from sim_bridge.world.clock import SimClock
 
 __all__ = [
+    "BUILDS",
     "F411_BOXES",
     "PROTOCOLS",
     "VARIANTS",
@@ -283,6 +284,16 @@ VARIANTS: dict[str, Variant] = {
 
 PROTOCOLS = ("msp", "mavlink")
 """What the virtual F411 speaks on its UART (``F411Config.protocol``)."""
+
+BUILDS: dict[str, dict[str, Any]] = {
+    "4.4": {"variant": "4.4"},
+    "4.5": {"variant": "4.5"},
+    "master": {"variant": "master"},
+    # what a stock SITL answers: master's MSP, a 256-per-g accelerometer, no battery sensor
+    "master-sitl": {"variant": "master", "acc_1g": 256, "battery_sensor": False},
+}
+"""The boards ``--fc-variant`` selects: the firmware generation and its sensors (an F411 with
+an MPU6000 and a voltage divider, unless said otherwise)."""
 
 
 @dataclass(frozen=True)
@@ -1412,15 +1423,17 @@ class VirtualFc:
 
     measures_imu = True
     realtime = False
+    paces = False
 
-    def __init__(self, params: Params, clock: SimClock, seed: int, protocol: str = "msp") -> None:
+    def __init__(self, params: Params, clock: SimClock, seed: int, protocol: str = "msp",
+                 build: str = "4.5") -> None:  # fmt: skip
         baud = params["fc.baud"]
         self.protocol = protocol
         self.line = UartLink(clock, host_baud=baud, device_baud=baud)
         self.uart = self.line.host
         # the scenario's t = 0 is taken as well after power-on: Betaflight's 5 s boot grace
         # has passed
-        config = F411Config(boot_grace_s=0.0, protocol=protocol)
+        config = F411Config(boot_grace_s=0.0, protocol=protocol, **_build(build))
         self.fc = VirtualF411(self.line.device, params, config, seed=seed)
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
@@ -1439,13 +1452,15 @@ class PtyFc(VirtualFc):
     firmware's FC link opens the terminal by its path through pyserial, as it would open
     ``/dev/ttyUSB0``. A pty carries bytes as fast as they come (no baud timing)."""
 
-    def __init__(self, params: Params, seed: int, announce: Callable[[str], Any] | None) -> None:
+    def __init__(self, params: Params, seed: int, announce: Callable[[str], Any] | None,
+                 build: str = "4.5") -> None:  # fmt: skip
         from sim_bridge.links import PtyLink, open_link
 
         baud = params["fc.baud"]
         self.protocol = "msp"
         self.pty = PtyLink(baud)
-        self.fc = VirtualF411(self.pty, params, F411Config(boot_grace_s=0.0), seed=seed)
+        config = F411Config(boot_grace_s=0.0, **_build(build))
+        self.fc = VirtualF411(self.pty, params, config, seed=seed)
         if announce is not None:
             announce(f"virtual F411 on {self.pty.path}")
         self.uart = open_link(self.pty.path, baud=baud)
@@ -1454,3 +1469,10 @@ class PtyFc(VirtualFc):
     def close(self) -> None:
         self.uart.close()
         self.pty.close()
+
+
+def _build(name: str) -> dict[str, Any]:
+    try:
+        return BUILDS[name]
+    except KeyError:
+        raise ValueError(f"F411 build {name!r}: choose from {', '.join(BUILDS)}") from None

@@ -23,8 +23,8 @@ spec                        effect
 ``imu:noise=0.05@20``       extra noise, σ rad/s on the gyro and m/s² on the accelerometer
 ``i2c:nack@12-12.5``        every I2C transaction NACKs (a disturbed bus)
 ``i2c:stuck@12-12.5``       the bus is held low (transactions fail as bus errors)
-``uart:gps:garbage=0.01``   each byte from the receiver is corrupted with probability 0.01
-``uart:fc:garbage=0.01``    likewise on the flight controller's line
+``uart:gps:garbage=0.01@0`` each byte from the receiver is corrupted with probability 0.01
+``uart:fc:garbage=0.01@0``  likewise on the flight controller's line
 ``fc:silent@40``            the FC's line goes dead both ways (a cut cable)
 ``motor3:out@25``           motor 3 (thesis numbering 1..4) delivers no thrust
 ==========================  ==================================================================
@@ -54,7 +54,7 @@ ADDRESS = {"baro": 0x77, "mag": 0x0E}
 _UNITS = {"baro": "m", "gps": "m", "mag": "deg", "imu": ""}
 _SPEC = re.compile(
     r"^(?P<target>[a-z][a-z0-9]*(?::[a-z]+)?):(?P<mode>[a-z]+)(?:=(?P<value>[+-]?[0-9.]+(?:e-?[0-9]+)?)"
-    r"(?P<unit>[a-z]*))?(?:@(?P<start>[0-9.]+)(?:-(?P<end>[0-9.]+))?)?$"
+    r"(?P<unit>[a-z]*))?(?:@(?P<start>[0-9.]*)(?:-(?P<end>[0-9.]+))?)?$"
 )
 _MODES = {
     "baro": {"off", "stuck", "glitch", "noise"},
@@ -114,7 +114,9 @@ def parse_fault(spec: str) -> Fault:
         raise ValueError(f"fault {spec!r}: a garbage probability must be in [0, 1]")
     if mode == "noise" and value < 0:  # type: ignore[operator]
         raise ValueError(f"fault {spec!r}: a noise sigma must not be negative")
-    start = float(m["start"]) if m["start"] else 0.0
+    if not m["start"]:
+        raise ValueError(f"fault {spec!r}: give when it starts, @START in seconds (e.g. @0)")
+    start = float(m["start"])
     end = float(m["end"]) if m["end"] else None
     if end is not None and end <= start:
         raise ValueError(f"fault {spec!r}: the end {end} s is not after the start {start} s")

@@ -32,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from firmware_ref.commander import Mode, Result
+from firmware_ref.commander import FLYING_MODES, Mode, Result
 from firmware_ref.drivers.suite import SensorHal
 from firmware_ref.firmware import Firmware
 from firmware_ref.params import PARAMS, Params
+from protocol import msp
 from protocol.fleet import HEALTH_BITS
 from sim_bridge.devices.rig import SensorRig
 from sim_bridge.devices.sensor_models import make_sensors
@@ -73,7 +74,10 @@ __all__ = [
 
 TICK_US = 1000
 RECORD_EVERY = 10  # ticks: the time series is 100 Hz
-TUMBLE_PITCH_RAD = math.radians(80.0)
+TUMBLE_PITCH_RAD = math.radians(80.0)  # |roll| or |pitch| past this: tumbling
+AIRBORNE_M = 0.5  # "left the ground": the gear this far above it
+FALL_MPS = 2.5  # a touchdown faster than this, with the motors running, is a crash
+TOUCHDOWN_M = 0.02  # gear this close to the ground: touching it
 HEALTH_FROM_TICK = 3000  # health events are reported from 3 s on (after the start-up)
 OPERATOR_RETRY_S = 10.0
 OPERATOR_RETRY_EVERY_S = 0.25
@@ -113,6 +117,7 @@ class SilConfig:
     faults: list[str] = field(default_factory=list)  # --fault specs (sim_bridge.runs.faults)
     realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.runs.pacing)
     fc_pty: bool = False  # the virtual F411 behind a pseudo-terminal (its path announced)
+    fc_variant: str = "4.5"  # the virtual F411's firmware and sensors (virtual_f411.BUILDS)
     sitl_host: str = "127.0.0.1"  # --fc betaflight-sitl
     sitl_ports: dict[str, Any] = field(default_factory=dict)  # BetaflightSitl's options (ports)
     announce: Any = None  # called with a line for the operator (the pty's path), or None
@@ -124,7 +129,7 @@ class SilConfig:
             "sensors": self.sensors, "fc": self.fc, "speed": self.speed,
             "noise_scale": self.noise_scale, "overrides": dict(self.overrides),
             "contact_set": self.contact_set, "contact_variant": self.contact_variant,
-            "faults": list(self.faults),
+            "faults": list(self.faults), "fc_variant": self.fc_variant,
         }  # fmt: skip
 
 
@@ -149,15 +154,22 @@ class SilResult:
     contacts: list[ContactEvent]
     metrics: dict[str, Any]
     mode_changes: list[tuple[float, str]]
+    failure: str | None = None  # why the run did not do its job (never armed, never flew)
+    interrupted: bool = False  # stopped by Ctrl-C: the metrics are of the time flown
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "scenario": self.scenario.name,
             "seed": self.config.seed,
             "sensors": self.config.sensors,
             "fc": self.config.fc,
             "metrics": self.metrics,
         }
+        if self.failure is not None:
+            out["failure"] = self.failure
+        if self.interrupted:
+            out["interrupted"] = True
+        return out
 
     def report_lines(self) -> list[str]:
         """The run as ``corequad-sim sil`` prints it: what flew, then one metric a line."""
@@ -194,7 +206,7 @@ FC_MODES = ("virtual", "virtual-mavlink", "inline", "betaflight-sitl", "msp:URL"
 
 
 def make_flight_controller(
-    config: SilConfig, params: Params, clock: SimClock, world: World
+    config: SilConfig, params: Params, clock: SimClock, world: World, plant: Plant | None = None
 ) -> FlightController:
     """The flight controller of ``--fc`` (``sim_bridge.fc``): ``virtual`` (over an in-memory
     UART, or a pty with ``fc_pty``), ``virtual-mavlink``, ``inline``, ``betaflight-sitl``, or
@@ -203,12 +215,12 @@ def make_flight_controller(
         return InlineFc(params, TICK_US)
     if config.fc == "virtual":
         if config.fc_pty:
-            return PtyFc(params, config.seed, config.announce)
-        return VirtualFc(params, clock, config.seed)
+            return PtyFc(params, config.seed, config.announce, build=config.fc_variant)
+        return VirtualFc(params, clock, config.seed, build=config.fc_variant)
     if config.fc == "virtual-mavlink":
-        return VirtualFc(params, clock, config.seed, protocol="mavlink")
+        return VirtualFc(params, clock, config.seed, protocol="mavlink", build=config.fc_variant)
     if config.fc == "betaflight-sitl":
-        return SitlFc(params, config.sitl_host, world, config.sitl_ports)
+        return SitlFc(params, config.sitl_host, world, config.sitl_ports, plant=plant)
     if config.fc.startswith(("msp:", "mavlink:")):
         return ExternalFc(params, config.fc)
     raise ValueError(f"flight controller {config.fc!r}: choose {', '.join(FC_MODES)}")
@@ -276,7 +288,7 @@ def run(config: SilConfig) -> SilResult:
     clock = SimClock()
     faults = FaultPlan(config.faults, config.seed)
     faults.check_sensors(config.sensors == "chips")
-    fc = make_flight_controller(config, params, clock, world)
+    fc = make_flight_controller(config, params, clock, world, plant)
     sensors, rig = make_sensor_source(config, plant, world, clock, fc_has_imu=fc.measures_imu)
     log = None
     hal = rig.hal() if rig is not None else None
@@ -330,6 +342,14 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     force = _ZERO3
     motors_cut = False
     crashed_at: float | None = None
+    crash_reason = ""
+    fc_link = fw.fc_link  # None with the inline FC: then the command is what is armed
+    armed_ticks = 0
+    was_armed = False
+    ground_z = plant.params.ground_z_m - plant.params.gear_height_m  # CoG z on the gear
+    top_z = ground_z  # the highest the CoG got (NED: the lowest z)
+    last_arm: tuple[Result, int] | None = None  # the commander's last answer to arm()
+    interrupted = False
     last_mode = None
     q16 = 1.0 / 65536
     m = fw.sensors
@@ -339,104 +359,127 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     health_events: list[tuple[float, str]] = []
     state = fw.state
     faulty = bool(faults)
-    pacer = Pacer(TICK_US) if config.realtime or fc.realtime else None
+    realtime = config.realtime or fc.realtime
+    pacer = Pacer(TICK_US) if realtime and not fc.paces else None
     gc_was_enabled = gc.isenabled()
-    if pacer is not None:
+    if realtime:
         gc.disable()  # a collection pause is a late tick; the loop makes few cycles
     wall_start = time.perf_counter()
-    for k in range(ticks):
-        now = k * TICK_US
-        t = now * 1e-6
-        if pacer is not None:
-            pacer.wait(k)
-        clock.set(now)
-        while commands and commands[0][0] <= t:
-            due, name, args, *deadline = commands.pop(0)
-            if log is not None:
-                log.command(now, name, args)
-            if name == "cut_motors":
-                motors_cut = True
-                continue
-            result = getattr(commander, name)(*args)
-            # the operator presses again while the drone is not ready (sensors starting up,
-            # not armed yet), as long as OPERATOR_RETRY_S allows
-            limit = deadline[0] if deadline else due + OPERATOR_RETRY_S
-            if result in RETRYABLE and t + OPERATOR_RETRY_EVERY_S <= limit:
-                bisect.insort(commands, (t + OPERATOR_RETRY_EVERY_S, name, args, limit),
-                              key=lambda c: c[0])  # fmt: skip
-        pos, vel, att, rates, f_body, _ = plant.sensor_truth()
-        if faulty:
-            rates, f_body = faults.imu(now, rates, f_body)
-        if rig is not None:
-            rig.step(now)
-        if sensors is not None:
-            sensors.update((pos, vel, att, rates, f_body), m)
-        if inline:
-            m.battery_v = math.floor(plant.battery.voltage * 65536 + 0.5)
-        m.link_rx_us = now
-        cmd = fw.tick(now)
-        outputs.add(cmd)
-        pwm = fc.pwm(now, cmd, fw, rates, f_body, plant)
-        if faulty:
-            pwm = faults.motors(now, pwm)
-        if state.health != health_seen:
-            new = state.health & ~health_seen
-            health_seen = state.health
-            if k >= HEALTH_FROM_TICK:  # not the sensors' start-up
-                health_events += [(t, name) for name, bit in HEALTH_BITS.items() if new & bit]
-        if motors_cut:
-            pwm = (0.0, 0.0, 0.0, 0.0)
-        try:
-            plant.step(pwm, TICK_US * 1e-6)
-        except (ArithmeticError, ValueError):  # the state ran away (after a tumble)
-            crashed_at = t
-            break
-        if abs(plant.x[2]) > TUMBLE_PITCH_RAD:
-            # The drone tumbles: past ±90° of pitch the thesis's Euler-angle model is
-            # singular. Control is lost; the flight ends here.
-            crashed_at = t
-            break
-        # Contact is judged on the state after the step; the cheap flag of the next tick's
-        # read-out is that state's, so the full contact state is only built while touching.
-        if watch_contacts:
-            now_touching = plant.in_contact()
-            if now_touching:
-                f = plant.contact_state().force_ned
+    k = 0
+    try:
+        for k in range(ticks):
+            now = k * TICK_US
+            t = now * 1e-6
+            if pacer is not None:
+                pacer.wait(k)
+            clock.set(now)
+            while commands and commands[0][0] <= t:
+                due, name, args, *deadline = commands.pop(0)
+                if log is not None:
+                    log.command(now, name, args)
+                if name == "cut_motors":
+                    motors_cut = True
+                    continue
+                result = getattr(commander, name)(*args)
+                if name == "arm":
+                    last_arm = (result, commander.detail)
+                # the operator presses again while the drone is not ready (sensors starting up,
+                # not armed yet), as long as OPERATOR_RETRY_S allows
+                limit = deadline[0] if deadline else due + OPERATOR_RETRY_S
+                if result in RETRYABLE and t + OPERATOR_RETRY_EVERY_S <= limit:
+                    bisect.insort(commands, (t + OPERATOR_RETRY_EVERY_S, name, args, limit),
+                                  key=lambda c: c[0])  # fmt: skip
+            pos, vel, att, rates, f_body, _ = plant.sensor_truth()
+            if faulty:
+                rates, f_body = faults.imu(now, rates, f_body)
+            if rig is not None:
+                rig.step(now)
+            if sensors is not None:
+                sensors.update((pos, vel, att, rates, f_body), m)
+            if inline:
+                m.battery_v = math.floor(plant.battery.voltage * 65536 + 0.5)
+            m.link_rx_us = now
+            cmd = fw.tick(now)
+            outputs.add(cmd)
+            pwm = fc.pwm(now, cmd, fw, rates, f_body, plant)
+            if faulty:
+                pwm = faults.motors(now, pwm)
+            if state.health != health_seen:
+                new = state.health & ~health_seen
+                health_seen = state.health
+                if k >= HEALTH_FROM_TICK:  # not the sensors' start-up
+                    health_events += [(t, name) for name, bit in HEALTH_BITS.items() if new & bit]
+            if motors_cut:
+                pwm = (0.0, 0.0, 0.0, 0.0)
+            armed = fc_link.armed if fc_link is not None else cmd.armed
+            if armed:
+                armed_ticks += 1
+            elif was_armed and pos[2] < ground_z - AIRBORNE_M and not motors_cut:
+                crashed_at, crash_reason = t, f"disarmed in the air at {ground_z - pos[2]:.2f} m"
+                break
+            was_armed = armed
+            if pos[2] < top_z:
+                top_z = pos[2]
+            try:
+                plant.step(pwm, TICK_US * 1e-6)
+            except (ArithmeticError, ValueError):  # the state ran away (after a tumble)
+                crashed_at, crash_reason = t, "the plant's state ran away"
+                break
+            x = plant.x
+            if abs(x[2]) > TUMBLE_PITCH_RAD or abs(x[0]) > TUMBLE_PITCH_RAD:
+                # The drone tumbles (or is upside down): past ±90° of pitch the thesis's
+                # Euler-angle model is singular. Control is lost; the flight ends here.
+                crashed_at, crash_reason = t, "tumbled (roll or pitch past 80°)"
+                break
+            if x[11] > FALL_MPS and x[10] > ground_z - TOUCHDOWN_M and not motors_cut:
+                crashed_at, crash_reason = t, f"fell onto the ground at {x[11]:.1f} m/s"
+                break
+            # Contact is judged on the state after the step; the cheap flag of the next tick's
+            # read-out is that state's, so the full contact state is only built while touching.
+            if watch_contacts:
+                now_touching = plant.in_contact()
+                if now_touching:
+                    f = plant.contact_state().force_ned
+                    if not in_contact:
+                        contacts.append(ContactEvent(t, pos[0], vel, att[1]))
+                    ev = contacts[-1]
+                    ev.peak_force_n = max(
+                        ev.peak_force_n, math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2)
+                    )
+                    force = f
+                elif in_contact:
+                    contacts[-1].t_end_s = t
+                    contacts[-1].v_out = plant.velocity()
+                    if len(contacts) == 1 and scenario.on_contact_end is not None:
+                        name, args = scenario.on_contact_end
+                        getattr(commander, name)(*args)
+                in_contact = now_touching
+            if k % RECORD_EVERY == 0:
+                sp, st = fw.setpoint, fw.state
+                if sp.mode != last_mode:
+                    last_mode = sp.mode
+                    mode_changes.append((t, Mode(sp.mode).name))
                 if not in_contact:
-                    contacts.append(ContactEvent(t, pos[0], vel, att[1]))
-                ev = contacts[-1]
-                ev.peak_force_n = max(ev.peak_force_n, math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2))
-                force = f
-            elif in_contact:
-                contacts[-1].t_end_s = t
-                contacts[-1].v_out = plant.velocity()
-                if len(contacts) == 1 and scenario.on_contact_end is not None:
-                    name, args = scenario.on_contact_end
-                    getattr(commander, name)(*args)
-            in_contact = now_touching
-        if k % RECORD_EVERY == 0:
-            sp, st = fw.setpoint, fw.state
-            if sp.mode != last_mode:
-                last_mode = sp.mode
-                mode_changes.append((t, Mode(sp.mode).name))
-            if not in_contact:
-                force = _ZERO3
-            row = (
-                t, *pos, *vel, *att,
-                sp.pos_n * q16, sp.pos_e * q16, sp.pos_d * q16,
-                st.pos_n * q16, st.pos_e * q16, st.pos_d * q16,
-                cmd.throttle * q16, *pwm, sp.mode, float(in_contact), *force,
-                plant.battery.voltage,
-            )  # fmt: skip
-            for name, value in zip(SERIES, row, strict=True):
-                rec[name].append(value)
+                    force = _ZERO3
+                row = (
+                    t, *pos, *vel, *att,
+                    sp.pos_n * q16, sp.pos_e * q16, sp.pos_d * q16,
+                    st.pos_n * q16, st.pos_e * q16, st.pos_d * q16,
+                    cmd.throttle * q16, *pwm, sp.mode, float(in_contact), *force,
+                    plant.battery.voltage,
+                )  # fmt: skip
+                for name, value in zip(SERIES, row, strict=True):
+                    rec[name].append(value)
+    except KeyboardInterrupt:  # Ctrl-C: the flight so far is measured
+        interrupted = True
     wall_time = time.perf_counter() - wall_start
     if gc_was_enabled:
         gc.enable()
     if log is not None:
         log.close(end_us=k * TICK_US, digest=outputs.hexdigest())
     series = {name: np.asarray(values, dtype=float) for name, values in rec.items()}
-    sim_time = (ticks if crashed_at is None else k + 1) * TICK_US * 1e-6
+    flown = k if interrupted else ticks if crashed_at is None else k + 1
+    sim_time = flown * TICK_US * 1e-6
     if crashed_at is not None and in_contact:
         contacts[-1].t_end_s = crashed_at
     metrics: dict[str, Any] = {}
@@ -445,8 +488,12 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     metrics["crashed"] = crashed_at is not None
     if crashed_at is not None:
         metrics["crash_time_s"] = round(crashed_at, 3)
+        metrics["crash_reason"] = crash_reason
         if metrics.get("control_kept") is None and contacts:
             metrics["control_kept"] = False
+    metrics.update(_flight_metrics(series, armed_ticks, ground_z - top_z, params))
+    if "control_kept" not in metrics:
+        metrics["control_kept"] = metrics["airborne"] and crashed_at is None
     metrics.update(fc.metrics())
     if pacer is not None:
         metrics.update(pacer.report().to_dict())
@@ -455,4 +502,46 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     metrics["sim_time_s"] = round(sim_time, 3)
     metrics["wall_time_s"] = round(wall_time, 3)
     metrics["realtime_factor"] = round(sim_time / wall_time, 1) if wall_time > 0 else None
-    return SilResult(config, scenario, series, contacts, metrics, mode_changes)
+    failure = _failure(metrics, last_arm, fc_link)
+    return SilResult(config, scenario, series, contacts, metrics, mode_changes, failure,
+                     interrupted)  # fmt: skip
+
+
+def _flight_metrics(series, armed_ticks: int, top_m: float, params: Params) -> dict[str, Any]:
+    """Whether the run flew: ``armed_s`` (time the FC was armed, or with the inline FC the
+    command), ``airborne`` (the gear ``AIRBORNE_M`` above the ground at some point),
+    ``max_altitude_m`` (of the gear), ``reached_setpoint`` (in flight, within
+    ``cmd.waypoint_radius`` of the setpoint at some sample)."""
+    flying = np.isin(series["mode"], [int(m) for m in FLYING_MODES])
+    err = np.abs(series["z"] - series["sp_z"])
+    reached = bool(np.any(flying & (err <= params["cmd.waypoint_radius"])))
+    return {
+        "armed_s": round(armed_ticks * TICK_US * 1e-6, 3),
+        "airborne": bool(top_m > AIRBORNE_M),
+        "max_altitude_m": round(top_m, 3),
+        "reached_setpoint": reached,
+    }
+
+
+def _failure(metrics: dict[str, Any], last_arm, fc_link) -> str | None:
+    """One line saying why a run did not do its job, or None: every scenario must arm and
+    leave the ground."""
+    if metrics["armed_s"] == 0:
+        if last_arm is not None and not last_arm[0].ok:
+            result, detail = last_arm
+            why = f"ARM answered {result.name}"
+            if result is Result.SENSOR_UNHEALTHY and detail:
+                why += " (" + ", ".join(n for n, b in HEALTH_BITS.items() if detail & b) + ")"
+            elif result is Result.BATTERY_LOW:
+                why += f" ({detail / 1000:.2f} V)"
+            return f"the drone never armed: {why}"
+        flags = getattr(fc_link, "arming_flags", 0)
+        if flags:
+            names = msp.arming_disable_flag_names(
+                flags, fc_link.arming_flag_count, api_version=fc_link.api_version
+            )
+            return f"the flight controller never armed: arming disabled by {' '.join(names)}"
+        return "the drone never armed"
+    if not metrics["airborne"]:
+        return f"the drone armed but never left the ground ({metrics['max_altitude_m']} m)"
+    return None

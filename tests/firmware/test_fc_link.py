@@ -39,19 +39,22 @@ class ScriptedFc:
         self.acc = (0, 0, 2048)  # 4.5 and later: an MPU6000's raw accADC, 2048 per g
         self.api = api
         self.battery_cv = 784  # 0.01 V
+        self.boxids = list(BOXIDS)
 
     def status(self):
-        modes = (1 << BOXIDS.index(0) if self.armed else 0) | 1 << BOXIDS.index(1)
+        modes = (1 << self.boxids.index(0) if self.armed else 0) | 1 << self.boxids.index(1)
+        extra = (modes >> 32).to_bytes(1, "little") if modes >> 32 else b""  # boxes 32 and up
         return msp.encode_payload(
-            "MSP_STATUS", cycleTime=1000, i2cErrorCount=0, sensors=0x21, flightModeFlags=modes,
-            pidProfileIndex=0, averageSystemLoadPercent=5, gyroCycleTime=0,
-            extraFlightModeFlags=b"", armingDisableFlagsCount=self.count,
+            "MSP_STATUS", cycleTime=1000, i2cErrorCount=0, sensors=0x21,
+            flightModeFlags=modes & 0xFFFFFFFF, pidProfileIndex=0, averageSystemLoadPercent=5,
+            gyroCycleTime=0, extraFlightModeFlags=extra, armingDisableFlagsCount=self.count,
             armingDisableFlags=self.flags, configStateFlags=0, cpuTemp=40,
         )  # fmt: skip
 
     def serve(self):
         for f in self.parser.feed(self.uart.read()):
             self.requests.append(f.cmd)
+            page = f.payload[0] if f.cmd == msp.MSP_BOXIDS and len(f.payload) else 0
             if f.cmd in self.silent:
                 continue
             payload = {
@@ -62,7 +65,7 @@ class ScriptedFc:
                     apiVersionMinor=self.api[1],
                 ),
                 msp.MSP_FC_VARIANT: lambda: b"BTFL",
-                msp.MSP_BOXIDS: lambda: bytes(BOXIDS),
+                msp.MSP_BOXIDS: lambda page=page: bytes(self.boxids[32 * page : 32 * page + 32]),
                 msp.MSP_MODE_RANGES: lambda: msp.encode_payload(
                     "MSP_MODE_RANGES", modeRanges=RANGES
                 ),
@@ -297,3 +300,13 @@ def test_0_v_from_the_fc_is_no_sensor_not_an_empty_battery():
     fc.battery_cv = 0
     fly(clock, link, fc, m, FcCommand(), 1.0)
     assert m.battery_v == link.battery_v == BATTERY_UNMONITORED
+
+
+def test_boxids_are_read_page_by_page_from_an_fc_with_more_than_32_boxes():
+    _p, clock, link, fc, m = make()
+    fc.boxids = [2, *range(3, 36), 0, 1, 27, 40, 41]  # 40 boxes: ARM and ANGLE on page 1
+    fly(clock, link, fc, m, FcCommand(), 1.5)
+    assert link.identified and link.box_ids == fc.boxids
+    assert fc.requests[:4] == [msp.MSP_API_VERSION, msp.MSP_FC_VARIANT, msp.MSP_BOXIDS,
+                               msp.MSP_BOXIDS]  # fmt: skip
+    assert link.angle_mode  # MSP_STATUS's bit 35 is ANGLE's: found on the second page

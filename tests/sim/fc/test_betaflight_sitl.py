@@ -16,10 +16,13 @@ import time
 
 import pytest
 
+from protocol import msp
 from sim_bridge.fc.betaflight_sitl import (
     FDM_FORMAT,
     FDM_PORT,
     FDM_SIZE,
+    MSP_RTC,
+    MSP_SET_RTC,
     RC_FORMAT,
     RC_PORT,
     RC_SIZE,
@@ -30,6 +33,7 @@ from sim_bridge.fc.betaflight_sitl import (
     SERVO_SIZE,
     TCP_BASE_PORT,
     BetaflightSitl,
+    FcClockProbe,
     fdm_packet,
     parse_servo_packet,
     parse_servo_packet_raw,
@@ -624,3 +628,55 @@ def test_bad_settings_raise():
         BetaflightSitl(servo_port=0, fdm_port=70000)
     with BetaflightSitl(servo_port=0) as a, pytest.raises(OSError, match="servo packets"):
         BetaflightSitl(servo_port=a.servo_address[1])
+
+
+# -- SITL's own clock, read over MSP ----------------------------------------------------------
+
+
+def test_the_clock_probe_reads_the_fcs_rate_against_sim_time():
+    """A scripted FC whose clock runs 1.2× sim time: the probe sets its RTC, asks MSP_RTC
+    every 0.25 s of sim time and reports 1.2; replies answered within the same sim instant,
+    so nothing here depends on the wall clock."""
+    server = socket.create_server(("127.0.0.1", 0))
+    probe = FcClockProbe("127.0.0.1", server.getsockname()[1], every_s=0.25, window_s=2.0)
+    conn, _ = server.accept()
+    conn.settimeout(5)
+    parser = msp.MspParser.for_flight_controller()
+    offset_ms = None
+    try:
+        t = 0.0
+        for _ in range(48):  # 12 s of sim time
+            probe.poll(t)  # sends MSP_RTC when due
+            fc_ms = round(1.2 * t * 1000)
+            for f in parser.feed(conn.recv(4096)):
+                if f.cmd == MSP_SET_RTC:
+                    secs, millis = struct.unpack("<IH", bytes(f.payload))
+                    offset_ms = secs * 1000 + millis - fc_ms
+                elif f.cmd == MSP_RTC:
+                    stamp = time.gmtime((offset_ms + fc_ms) // 1000)
+                    payload = struct.pack("<HBBBBBH", stamp.tm_year, stamp.tm_mon, stamp.tm_mday,
+                                          stamp.tm_hour, stamp.tm_min, stamp.tm_sec,
+                                          (offset_ms + fc_ms) % 1000)  # fmt: skip
+                    conn.sendall(msp.encode_response(MSP_RTC, payload))
+            wait_for(lambda t=t: (probe.samples and probe.samples[-1][0] == t) or probe.poll(t))
+            t += 0.25
+        stats = probe.stats()
+    finally:
+        probe.close()
+        conn.close()
+        server.close()
+    assert offset_ms is not None and len(probe.samples) == 48
+    assert stats["fc_clock_ratio_p50"] == pytest.approx(1.2, abs=1e-3)
+    assert stats["fc_clock_ratio_p1"] == pytest.approx(1.2, abs=1e-3)
+    assert stats["fc_clock_ratio_p99"] == pytest.approx(1.2, abs=1e-3)
+    assert stats["fc_clock_ratio_run"] == pytest.approx(1.2, abs=1e-3)
+
+
+def test_the_clock_probe_says_why_it_measured_nothing():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    probe = FcClockProbe("127.0.0.1", port)
+    probe.poll(0.0)
+    assert probe.error.startswith(f"no MSP port at 127.0.0.1:{port}")
+    assert probe.stats()["fc_clock_ratio_p50"] is None

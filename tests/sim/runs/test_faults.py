@@ -20,7 +20,7 @@ from sim_bridge.world.clock import SimClock
         ("mag:glitch=-30deg@2-4.5", "mag", "glitch", -30.0, 2_000_000, 4_500_000),
         ("imu:noise=0.05@1", "imu", "noise", 0.05, 1_000_000, None),
         ("i2c:nack@12-12.5", "i2c", "nack", None, 12_000_000, 12_500_000),
-        ("uart:gps:garbage=0.01", "uart:gps", "garbage", 0.01, 0, None),
+        ("uart:gps:garbage=0.01@0", "uart:gps", "garbage", 0.01, 0, None),
         ("fc:silent@40", "fc", "silent", None, 40_000_000, None),
         ("motor3:out@25", "motor3", "out", None, 25_000_000, None),
     ],
@@ -42,6 +42,8 @@ def test_specs_parse(spec, target, mode, value, start, end):
         ("uart:gps:garbage=1.5", r"\[0, 1\]"),
         ("gps:off@30-20", "not after the start"),
         ("motor5:out@1", "unknown target"),
+        ("gps:off", "@START"),  # a fault that says when it starts
+        ("baro:stuck@", "@START"),
     ],
 )
 def test_bad_specs_are_refused_naming_them(spec, why):
@@ -90,7 +92,7 @@ def test_i2c_faults_nack_hold_the_bus_or_freeze_one_chip():
 def test_uart_garbage_corrupts_at_its_rate_and_silence_cuts_both_ways():
     clock = SimClock()
     line = UartLink(clock, host_baud=115200, device_baud=115200, host_buffer=1 << 20)
-    uart = FaultyUart(line.host, clock, [parse_fault("uart:gps:garbage=0.1"),
+    uart = FaultyUart(line.host, clock, [parse_fault("uart:gps:garbage=0.1@0"),
                                          parse_fault("fc:silent@2")], random.Random(1))  # fmt: skip
     data = bytes(range(256)) * 40
     line.device.write(data)

@@ -13,6 +13,7 @@ import pytest
 from firmware_ref import fixed as fx
 from firmware_ref.firmware import FcCommand, Sensors
 from firmware_ref.params import Params
+from sim_bridge import cli
 from sim_bridge.devices.sensor_models import NoisySensors, TruthSensors
 from sim_bridge.fc.inline import InlineFlightController
 from sim_bridge.runs.sil import SERIES, SilConfig, run
@@ -147,3 +148,97 @@ def test_cli_json_and_files(tmp_path):
     assert header.split(",") == list(SERIES)
     bad = subprocess.run([script, "sil", "hover", "--set", "x"], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+# -- a run that did not fly says so -------------------------------------------------------------
+
+
+def test_every_run_reports_whether_it_flew():
+    r = run(SilConfig(scenario="hover", sensors="chips", fc="virtual", duration_s=14.0))
+    m = r.metrics
+    assert 12.0 < m["armed_s"] < 14.0 and m["airborne"] and 1.9 < m["max_altitude_m"] < 2.3
+    assert m["reached_setpoint"] and m["control_kept"] and r.failure is None
+
+
+def test_a_drone_refused_to_arm_fails_with_the_reason():
+    r = run(SilConfig(scenario="hover", sensors="chips", fc="virtual", duration_s=12.0,
+                      faults=["baro:off@0"]))  # fmt: skip
+    assert r.metrics["armed_s"] == 0 and not r.metrics["airborne"]
+    assert r.failure == "the drone never armed: ARM answered SENSOR_UNHEALTHY (BARO_FAULT)"
+
+
+def test_a_run_too_short_to_take_off_fails_as_never_airborne():
+    r = run(SilConfig(scenario="hover", sensors="noisy", duration_s=2.0))
+    assert r.metrics["armed_s"] > 0 and not r.metrics["airborne"]
+    assert r.failure.startswith("the drone armed but never left the ground")
+
+
+def test_a_lost_motor_is_a_crash_with_its_reason():
+    r = run(SilConfig(scenario="hover", sensors="noisy", duration_s=20.0,
+                      faults=["motor3:out@10"]))  # fmt: skip
+    m = r.metrics
+    assert m["crashed"] and 10.0 < m["crash_time_s"] < 12.0 and not m["control_kept"]
+    assert m["crash_reason"].startswith(("tumbled", "fell onto the ground"))
+
+
+def test_cli_exits_1_naming_why_a_run_did_not_fly(tmp_path, capsys):
+    code = cli.main(["sil", "hover", "--duration", "2", "--no-plot", "--sensors", "noisy",
+                     "--fc", "inline"])  # fmt: skip
+    out, err = capsys.readouterr()
+    assert code == 1 and "armed_s" in out
+    assert err.strip().startswith("corequad-sim: error: the drone armed but never left the ground")
+
+
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["hover", "--speed", "3"], "--speed applies to the wall scenario only"),
+        (["hover", "--air-loss", "0.1"], "--air-loss applies to --fleet N only"),
+        (["hover", "--sitl-host", "127.0.0.1"], "--sitl-host applies to --fc betaflight-sitl"),
+        (["hover", "--fc", "inline", "--fc-variant", "4.4"], "--fc-variant applies to"),
+        (["hover", "--fleet", "2", "--insecure", "--record", "x.cqlog"], "does not apply"),
+    ],
+)
+def test_options_that_would_do_nothing_are_refused(argv, why, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["sil", *argv])
+    assert exc.value.code == 2 and why in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["--fc", "msp:/dev/corequad-nope"], "cannot open link '/dev/corequad-nope'"),
+        (["--fc", "msp:socket://127.0.0.1:9"], "Connection refused"),
+        (["--record", "/nonexistent/dir/x.cqlog"], "cannot write the log"),
+        (["--plot", "/nonexistent/x.png"], "cannot write the plot"),
+        (["--fault", "gps:off"], "@START"),
+    ],
+)
+def test_job_failures_are_one_line_and_exit_1(argv, why, capsys):
+    assert cli.main(["sil", "hover", "--duration", "1", *argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0], err
+
+
+def test_a_flat_2s_pack_refuses_to_arm_and_a_board_without_a_sensor_arms():
+    """An empty 2S pack (6.5 V resting, 3.27 V a cell: below cmd.battery_low_v) refuses
+    LOW_BATTERY (6.0 V: tests/firmware/test_commander.py); the same flight on an F411 that
+    measures no voltage (0 V, as SITL) arms and flies."""
+    flat = run(SilConfig(scenario="hover", sensors="chips", fc="virtual", duration_s=14.0,
+                         overrides={"plant.battery_soc0": 0.0}))  # fmt: skip
+    assert flat.metrics["armed_s"] == 0
+    assert flat.failure.startswith("the drone never armed: ARM answered BATTERY_LOW (6.")
+    blind = run(SilConfig(scenario="hover", sensors="chips", fc="virtual", duration_s=14.0,
+                          fc_variant="master-sitl"))  # fmt: skip
+    assert blind.failure is None and blind.metrics["airborne"]
+    assert "BATTERY_UNMONITORED" not in " ".join(blind.metrics["health_events"])  # from t = 0
+
+
+@pytest.mark.parametrize("build", ["4.4", "4.5", "master", "master-sitl"])
+def test_the_firmware_learns_each_builds_accelerometer_scale_and_flies(build):
+    r = run(SilConfig(scenario="hover", sensors="chips", fc="virtual", duration_s=20.0,
+                      fc_variant=build))  # fmt: skip
+    m = r.metrics
+    assert r.failure is None and m["reached_setpoint"] and not m["crashed"]
+    assert m["altitude_error_rms_m"] < 0.15

@@ -1,0 +1,177 @@
+"""A stock Betaflight SITL binary as a run's flight controller: provisioned, started, stopped.
+
+``corequad-sim sil SCENARIO --fc betaflight-sitl --sitl PATH`` flies a scenario against the
+SITL build at PATH (``make TARGET=SITL`` in a Betaflight tree gives
+``obj/main/betaflight_SITL.elf``; docs/betaflight-sitl.md) without further set-up:
+
+1. **A private network.** SITL binds its UDP and TCP ports on every address, also while it
+   provisions a configuration, so the run re-executes itself in a new network namespace with
+   only the loopback interface up (``unshare -n``, or ``unshare -r -n`` for a user without
+   root where user namespaces are allowed) and everything that talks to SITL runs inside it.
+   Without a namespace the run refuses: nothing is started on the host's interfaces.
+2. **The configuration**, Betaflight's own way: ``PATH --config FILE`` runs the CLI lines of
+   :data:`CONFIG` and saves ``eeprom.bin`` in the working directory (SITL keeps its
+   configuration there). The lines are what corequad's firmware needs of any Betaflight: the
+   receiver over MSP, ARM and ANGLE on AUX1 and AUX2, the yaw direction of the thesis's
+   propellers, and a second MSP port (UART2, TCP 5762) on which the bridge reads SITL's
+   clock. A working directory given with ``--sitl-dir`` keeps its ``eeprom.bin`` across runs
+   (provisioned once); by default each run provisions a fresh temporary one.
+3. **The process**: started in the working directory with its output line-buffered into
+   ``sitl.log`` there, waited for until its MSP port accepts, stopped (SIGTERM, then SIGKILL)
+   when the flight ends, whatever its outcome.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+from sim_bridge.fc.betaflight_sitl import MSP_UART, TCP_BASE_PORT
+
+__all__ = [
+    "CONFIG",
+    "IN_NAMESPACE_ENV",
+    "SitlError",
+    "private_network_command",
+    "provision",
+    "reexec_in_private_network",
+    "running_sitl",
+]
+
+CONFIG = """\
+# corequad: what the ESP32 firmware needs of Betaflight (docs/betaflight-sitl.md)
+feature -RX_UDP
+feature RX_MSP
+aux 0 0 0 1700 2100 0 0
+aux 1 1 1 1700 2100 0 0
+set yaw_motors_reversed = ON
+set msp_uart_2 = UART2
+save
+"""
+"""The CLI lines ``--config`` applies: RC over MSP (master's SITL reads UDP RC by default),
+ARM on AUX1 and ANGLE on AUX2 at 1700–2100 µs, the thesis's propeller directions, MSP on
+UART2 for the clock probe. Master's CLI names ports by feature (``msp_uart_2``); 4.5 and
+older have the ``serial`` command instead and their SITL defaults to RX_MSP already."""
+
+IN_NAMESPACE_ENV = "COREQUAD_SITL_NETNS"  # set in the re-executed run: already private
+CONFIG_FILE = "corequad-sitl.txt"
+EEPROM = "eeprom.bin"  # where SITL keeps its configuration (its working directory)
+START_TIMEOUT_S = 15.0
+
+
+class SitlError(Exception):
+    """SITL could not be provisioned, started or isolated; the message says why."""
+
+
+def _check_binary(path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    if not p.is_file() or not os.access(p, os.X_OK):
+        raise SitlError(f"no SITL binary at {p} (build it: make TARGET=SITL; see "
+                        "docs/betaflight-sitl.md)")  # fmt: skip
+    return p.resolve()
+
+
+def private_network_command(argv: Sequence[str]) -> list[str]:
+    """``argv`` run in a new network namespace whose only interface, loopback, is up."""
+    unshare = shutil.which("unshare")
+    ip = shutil.which("ip")
+    if unshare is None or ip is None:
+        raise SitlError("a private network needs unshare and ip (util-linux, iproute2)")
+    user = [] if os.geteuid() == 0 else ["-r"]  # an unprivileged user: a user namespace too
+    script = f'{ip} link set lo up && exec "$@"'
+    return [unshare, *user, "-n", "sh", "-c", script, "sh", *argv]
+
+
+def provision(binary: str | os.PathLike[str], workdir: str | os.PathLike[str]) -> Path:
+    """Write :data:`CONFIG` into ``workdir`` and apply it with ``binary --config`` (in a
+    private network: SITL binds its ports while it provisions); returns ``eeprom.bin``."""
+    exe = _check_binary(binary)
+    wd = Path(workdir)
+    wd.mkdir(parents=True, exist_ok=True)
+    (wd / CONFIG_FILE).write_text(CONFIG, encoding="utf-8")
+    cmd = [str(exe), "--config", CONFIG_FILE]
+    if os.environ.get(IN_NAMESPACE_ENV) != "1":
+        cmd = private_network_command(cmd)
+    try:
+        done = subprocess.run(cmd, cwd=wd, capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise SitlError(f"provisioning {exe} failed: {exc}") from None
+    log = done.stdout + done.stderr
+    (wd / "provision.log").write_text(log, encoding="utf-8")
+    eeprom = wd / EEPROM
+    if done.returncode != 0 or not eeprom.is_file():
+        tail = " | ".join(line for line in log.splitlines()[-3:] if line.strip())
+        raise SitlError(f"{exe} --config {CONFIG_FILE} did not save {eeprom} "
+                        f"(exit {done.returncode}: {tail})")  # fmt: skip
+    rejected = [line for line in log.splitlines() if "###ERROR" in line or "Invalid" in line]
+    if rejected:
+        raise SitlError(f"SITL refused a configuration line: {rejected[0].strip()}")
+    return eeprom
+
+
+def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SitlError(f"SITL exited (code {proc.returncode}) before its MSP port opened")
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+            return
+        time.sleep(0.05)
+    raise SitlError(f"SITL's MSP port {port} did not open within {timeout_s:g} s")
+
+
+@contextlib.contextmanager
+def running_sitl(binary: str | os.PathLike[str],
+                 workdir: str | os.PathLike[str] | None = None) -> Iterator[Path]:  # fmt: skip
+    """Provision (unless ``workdir`` has its ``eeprom.bin``) and start SITL; yields the
+    working directory; stops SITL on the way out. Call it inside the private network (the
+    re-executed run, :data:`IN_NAMESPACE_ENV`)."""
+    if os.environ.get(IN_NAMESPACE_ENV) != "1":
+        raise SitlError("SITL is started only inside a private network namespace")
+    exe = _check_binary(binary)
+    with contextlib.ExitStack() as stack:
+        if workdir is None:
+            workdir = stack.enter_context(tempfile.TemporaryDirectory(prefix="corequad-sitl-"))
+        wd = Path(workdir)
+        if not (wd / EEPROM).is_file():
+            provision(exe, wd)
+        stdbuf = shutil.which("stdbuf")
+        cmd = [stdbuf, "-oL", str(exe)] if stdbuf else [str(exe)]
+        log = stack.enter_context((wd / "sitl.log").open("w", encoding="utf-8"))
+        proc = subprocess.Popen(cmd, cwd=wd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            # the last connection check is itself a client the SITL UART takes and drops
+            _wait_for_port(TCP_BASE_PORT + MSP_UART, proc, START_TIMEOUT_S)
+            time.sleep(0.2)
+            yield wd
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+
+
+def reexec_in_private_network(argv: Sequence[str]) -> int:
+    """Run ``python -m sim_bridge.cli argv`` again inside a private network namespace and
+    return its exit status (the output is the child's)."""
+    try:
+        probe = subprocess.run(private_network_command(["true"]), capture_output=True, text=True)
+    except OSError as exc:
+        raise SitlError(f"cannot make a private network namespace ({exc})") from None
+    if probe.returncode != 0:
+        why = probe.stderr.strip().splitlines()[-1:] or [f"exit {probe.returncode}"]
+        raise SitlError(f"cannot make a private network namespace (unshare: {why[0]}); "
+                        "run SITL yourself as docs/betaflight-sitl.md says")  # fmt: skip
+    cmd = private_network_command([sys.executable, "-m", "sim_bridge.cli", *argv])
+    env = {**os.environ, IN_NAMESPACE_ENV: "1"}
+    return subprocess.run(cmd, env=env).returncode
