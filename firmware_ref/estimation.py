@@ -538,9 +538,14 @@ class PositionAxis:
         self._off_p = 0
         self._off_v = 0
 
-    def update(self, acc: int, pos: int | None = None, vel: int | None = None) -> tuple[int, int]:
+    def update(
+        self, acc: int, pos: int | None = None, vel: int | None = None, reset_vel: bool = False
+    ) -> tuple[int, int]:
         """One step with the axis acceleration (Q16 m/s²) and, when a fix came, its position
-        (Q16 m) and optionally velocity (Q16 m/s), both as of the delay ago; → (pos, vel)."""
+        (Q16 m) and optionally velocity (Q16 m/s), both as of the delay ago; → (pos, vel).
+        ``reset_vel``: correct the velocity by the whole of the GNSS velocity's innovation
+        (the state the delay ago becomes the fix's velocity, and now shifts with it), as
+        after a contact whose impulse the acceleration could not carry."""
         dt32 = self._dt32
         v = self._v32
         v_new = v + ((acc * dt32 + _RND) >> 16)
@@ -565,8 +570,11 @@ class PositionAxis:
                 dv = (e * (g if g < _COEF_MAX else _COEF_MAX) + _RND) >> 16
                 if vel is not None:
                     ev = _sat(((vel << 16) - (hv[j] + self._off_v) + _RND) >> 16)
-                    g = self._kvv32 * n
-                    dv += (ev * (g if g < _COEF_MAX else _COEF_MAX) + _RND) >> 16
+                    if reset_vel:
+                        dv = ev << 16
+                    else:
+                        g = self._kvv32 * n
+                        dv += (ev * (g if g < _COEF_MAX else _COEF_MAX) + _RND) >> 16
                 p += dp
                 v_new += dv
                 self._off_p += dp
@@ -618,9 +626,11 @@ class HorizontalFilter:
         acc_e: int,
         fix: tuple[int, int] | None = None,
         vel: tuple[int, int] | None = None,
+        reset_vel: bool = False,
     ) -> tuple[int, int, int, int]:
         """One step with NED horizontal acceleration and, when a fix came, its (N, E) position
-        and optionally velocity (Q16); → (pos_n, pos_e, vel_n, vel_e)."""
+        and optionally velocity (Q16); → (pos_n, pos_e, vel_n, vel_e). ``reset_vel``: take the
+        fix's velocity whole (:meth:`PositionAxis.update`)."""
         if fix is None:
             pn, vn = self.north.update(acc_n)
             pe, ve = self.east.update(acc_e)
@@ -628,8 +638,8 @@ class HorizontalFilter:
             pn, vn = self.north.update(acc_n, fix[0])
             pe, ve = self.east.update(acc_e, fix[1])
         else:
-            pn, vn = self.north.update(acc_n, fix[0], vel[0])
-            pe, ve = self.east.update(acc_e, fix[1], vel[1])
+            pn, vn = self.north.update(acc_n, fix[0], vel[0], reset_vel)
+            pe, ve = self.east.update(acc_e, fix[1], vel[1], reset_vel)
         return pn, pe, vn, ve
 
 

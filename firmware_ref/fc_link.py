@@ -7,10 +7,13 @@ request budget, the throttle curve).
 
 Start-up (``identify``): one request at a time, each answered before the next, resent after
 ``fc.reply_timeout_ms``: MSP_API_VERSION, MSP_FC_VARIANT, MSP_BOXIDS (page by page while a page
-comes back full: 32 boxes each), MSP_MODE_RANGES,
-MSP_RX_MAP, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and range of
-ARM and ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order) and the arming-disable
-flag count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC.
+comes back full: 32 boxes each), MSP_MODE_RANGES, MSP_RX_MAP, MSP_RC_TUNING,
+MSP_PID_ADVANCED, MSP_STATUS, MSP_ANALOG. So the channel order (RX map), the AUX channel and
+range of ARM and ANGLE (mode ranges), the flight-mode bit of each box (BOXIDS order), the
+stick curves and ``angle_limit`` (rate profile, PID profile) and the arming-disable flag
+count (the bit of ARM_SWITCH moves between Betaflight versions) come from the FC. An FC that
+answers a request with an error is taken not to have it (an FC that is not Betaflight,
+``BTFL``, keeps the linear sticks of ``fc.angle_limit`` and ``fc.yaw_rate_max``).
 
 Running (``run``), every link tick (``sched.link_hz``, 50 Hz): one MSP_SET_RAW_RC with
 the sticks, then the polls the budget leaves. Betaflight answers one MSP command per serial
@@ -22,19 +25,12 @@ them. At the defaults: RC 50/s, polls 30/s (MSP_ATTITUDE and MSP_RAW_IMU 11.25/s
 MSP_STATUS and MSP_ANALOG 3.75/s each; MSP_STATUS every poll while the FC's arming state
 differs from the one commanded).
 
-Sticks (internal channel order R, P, Y, T, AUX1…, sent in the FC's raw order), with the
-FC's angle-mode scaling (``fc.angle_limit``, ``fc.yaw_rate_max``):
-
-- roll µs = 1500 + 500·φ_sp/limit; pitch µs = 1500 − 500·θ_sp/limit (stick up is nose down;
-  θ > 0 is nose up in FRD);
-- yaw: angle mode's yaw stick is a rate, so the yaw angle loop runs here:
-  r = ``fc.yaw_p``·wrap(ψ_sp − ψ), yaw µs = 1500 + 500·r/``fc.yaw_rate_max``;
-- throttle: the FC maps the stick above ``fc.mincheck_us`` linearly onto idle..1 of each
-  motor, so the collective PWM ratio u becomes mincheck + (2000 − mincheck)·(u − idle)/(1 −
-  idle); 1000 while disarmed or with the collective at zero;
-- AUX: ARM in the middle of its range while commanded armed (and held low while the FC
-  reports a reason not to arm, so the FC's ARM_SWITCH latch is not tripped; lowered for one
-  frame when it was), ANGLE always in the middle of its range.
+Sticks (internal channel order R, P, Y, T, AUX1…, sent in the FC's raw order):
+:class:`firmware_ref.sticks.Sticks` inverts the FC's curves (Betaflight 4.5 and later take
+the angle-mode angle through the rate curve, so a small stick asks for a much smaller angle
+than its share of the throw); AUX: ARM in the middle of its range while commanded armed (and
+held low while the FC reports a reason not to arm, so the FC's ARM_SWITCH latch is not
+tripped; lowered for one frame when it was), ANGLE always in the middle of its range.
 
 Read back: MSP_ATTITUDE (roll and pitch, 0.1°, pitch positive nose down) becomes the
 attitude the firmware's position loops use (:class:`FcAttitude`; yaw comes from the ESP32's
@@ -56,6 +52,16 @@ Until a scale is taken FC_IMU_SCALE is set (a pre-arm fault: arming is refused) 
 specific force is passed on normalised to 1 g, so the estimators at rest see gravity; a
 measured 1 g that matches no candidate keeps it set (the FC moves, or its scale is unknown).
 The gyro is not used (the FC flies the attitude).
+
+Contacts (:class:`ContactGate`): MSP_RAW_IMU arrives about 11 times a second and each sample
+stands for the specific force until the next. A wall contact lasts about 50 ms; one sample
+of it (Betaflight low-passes accADC at 25 Hz first, ``acc_lpf_hz``), held 90 ms, made the
+position filter integrate −9 m/s where the bounce was −2.5 m/s, and the drone, thinking it
+was flying away, pushed back into the wall. A sample whose body-horizontal specific force
+exceeds ``fc.contact_acc`` (8 m/s²; free flight has only drag there: 2.6 m/s² at 5 m/s) is
+therefore not passed on, and the next GNSS fix sets the horizontal velocity. Measured on the
+virtual F411's wall demo over seeds 0–9: control kept 10/10 with 4.4 and with 4.5 (without
+the gate, 5–7/10).
 """
 
 from __future__ import annotations
@@ -67,10 +73,12 @@ from firmware_ref.commander import BATTERY_UNMONITORED
 from firmware_ref.estimation import HeadingFilter
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
+from firmware_ref.sticks import STICK_MAX, STICK_MIN, Sticks
 from protocol import msp
+from protocol.betaflight_rates import AxisRates, angle_from_setpoint, rates_from_rc_tuning
 from protocol.fleet import HEALTH_BITS
 
-__all__ = ["FcAttitude", "LinkBudget", "MspFcLink", "Sticks"]
+__all__ = ["ContactGate", "FcAttitude", "LinkBudget", "MspFcLink"]
 
 FC_LINK_LOST = HEALTH_BITS["FC_LINK_LOST"]
 FC_ARMING_BLOCKED = HEALTH_BITS["FC_ARMING_BLOCKED"]
@@ -88,6 +96,8 @@ IDENTIFY = (
     msp.MSP_BOXIDS,
     msp.MSP_MODE_RANGES,
     msp.MSP_RX_MAP,
+    msp.MSP_RC_TUNING,  # the stick curves
+    msp.MSP_PID_ADVANCED,  # angle_limit
     msp.MSP_STATUS,
     msp.MSP_ANALOG,  # the battery, before the commander's pre-arm check looks at it
 )
@@ -124,41 +134,6 @@ _REPLY_PAYLOAD = {
     msp.MSP_MOTOR: 16,
 }
 _V1_OVERHEAD = 6  # $ M dir size cmd ... ck
-_STICK_MID = 1500
-_STICK_HALF = 500
-_STICK_MIN = 1000
-_STICK_MAX = 2000
-
-
-class Sticks:
-    """The stick encoding of the module docstring, shared by the MSP and MAVLink links:
-    :meth:`encode` gives (roll, pitch, yaw, throttle) in µs."""
-
-    __slots__ = ("_idle", "_limit", "_mincheck", "_yaw_max", "_yaw_p")
-
-    def __init__(self, params: Params) -> None:
-        self._limit = fx.from_float(params["fc.angle_limit"])
-        self._yaw_max = fx.from_float(params["fc.yaw_rate_max"])
-        self._yaw_p = fx.from_float(params["fc.yaw_p"])
-        self._idle = fx.from_float(params["fc.motor_idle"])
-        self._mincheck = params["fc.mincheck_us"]
-
-    def encode(self, cmd, flying: bool, yaw: int) -> tuple[int, int, int, int]:
-        """The sticks for ``cmd`` (an ``FcCommand``) with the heading ``yaw`` (Q16 rad);
-        centred with the throttle low unless ``flying``."""
-        if not flying:
-            return _STICK_MID, _STICK_MID, _STICK_MID, _STICK_MIN
-        roll = _stick(_STICK_MID + fx.muldiv(cmd.roll, _STICK_HALF, self._limit))
-        pitch = _stick(_STICK_MID - fx.muldiv(cmd.pitch, _STICK_HALF, self._limit))
-        rate = fx.mul(self._yaw_p, fx.wrap_pi(cmd.yaw - yaw))
-        yaw_us = _stick(_STICK_MID + fx.muldiv(rate, _STICK_HALF, self._yaw_max))
-        thr = cmd.throttle - self._idle
-        if thr > 0:
-            span = _STICK_MAX - self._mincheck
-            throttle = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
-        else:
-            throttle = self._mincheck
-        return roll, pitch, yaw_us, throttle
 
 
 @dataclass(frozen=True)
@@ -180,6 +155,31 @@ class LinkBudget:
     @property
     def line_load(self) -> float:
         return max(self.tx_bytes_per_s, self.rx_bytes_per_s) / self.line_bytes_per_s
+
+
+class ContactGate:
+    """Keeps a contact's force out of the position filters (see the module doc). A free-flying
+    multirotor's specific force lies along its body z (thrust) but for drag; a body-horizontal
+    component above ``fc.contact_acc`` is a contact. Held from one sparse FC sample to the
+    next it would integrate a far larger impulse than the contact's; so such a sample is
+    not passed on (the last free-flight one stays) and ``sensors.acc_contact`` asks the
+    position filter to take the next GNSS fix's velocity whole."""
+
+    __slots__ = ("_limit2", "contacts")
+
+    def __init__(self, params: Params) -> None:
+        limit = fx.from_float(params["fc.contact_acc"])
+        self._limit2 = fx.mul(limit, limit)
+        self.contacts = 0  # samples kept out
+
+    def free_flight(self, ax: int, ay: int, sensors) -> bool:
+        """Whether a sample's body-horizontal specific force (Q16 m/s², FRD) is free flight;
+        if not, count it and flag ``sensors``."""
+        if fx.add(fx.mul(ax, ax), fx.mul(ay, ay)) <= self._limit2:
+            return True
+        self.contacts += 1
+        sensors.acc_contact = True
+        return False
 
 
 class FcAttitude:
@@ -233,6 +233,7 @@ class MspFcLink:
         self._acc_fixed = p["fc.acc_lsb_per_g"]  # 0: learn it
         self._scale_tol_ppm = round(p["fc.scale_tolerance"] * 1_000_000)
         self._scale_n = p["fc.scale_samples"]
+        self.contact = ContactGate(p)
         self.acc_lsb_per_g: int | None = None  # learned (or confirmed) at rest
         self.rest_lsb: int | None = None  # the last measured 1 g at rest, LSB
         self._rest: list[int] = []  # magnitudes of the latest readings at rest
@@ -266,6 +267,7 @@ class MspFcLink:
         self.arming_flag_count = 0
         self.battery_v: int | None = None  # Q16 V
         self.motor_us: tuple[int, ...] = ()  # MSP_MOTOR, with fc.poll_motors
+        self.rates: tuple[AxisRates, AxisRates, AxisRates] | None = None  # MSP_RC_TUNING
         self._aux_arm: tuple[int, int, int] | None = None  # aux index, on µs, off µs
         self._aux_angle: tuple[int, int] | None = None  # aux index, on µs
         # link state
@@ -354,9 +356,10 @@ class MspFcLink:
             if lsb is None:
                 lsb = magnitude if magnitude > 0 else 1  # provisional: 1 g as it reads
             g = self._g
-            sensors.ax = fx.muldiv(ax, g, lsb)
-            sensors.ay = -fx.muldiv(ay, g, lsb)
-            sensors.az = -fx.muldiv(az, g, lsb)
+            fx_, fy_ = fx.muldiv(ax, g, lsb), -fx.muldiv(ay, g, lsb)
+            if self.contact.free_flight(fx_, fy_, sensors):
+                sensors.ax, sensors.ay = fx_, fy_
+                sensors.az = -fx.muldiv(az, g, lsb)
         elif cmd == msp.MSP_STATUS:
             self._on_status(f)
         elif cmd == msp.MSP_MOTOR:
@@ -385,6 +388,19 @@ class MspFcLink:
             self._aux_arm, self._aux_angle = _aux_channels(self.mode_ranges)
         elif cmd == msp.MSP_RX_MAP:
             self.rcmap = list(f["rcmap"])
+        elif cmd == msp.MSP_RC_TUNING and self.variant == "BTFL":
+            try:
+                self.rates = rates_from_rc_tuning(f)
+            except ValueError:
+                self.rates = None  # a rates type or value this firmware does not know
+            else:
+                self.sticks.set_fc(self.rates, angle_from_setpoint(self.api_version))
+        elif (
+            cmd == msp.MSP_PID_ADVANCED
+            and self.variant == "BTFL"
+            and 0 < f["levelAngleLimit"] <= 90  # Betaflight allows 10..90
+        ):
+            self.sticks.set_fc(angle_limit_deg=f["levelAngleLimit"])
         if not self.identified and cmd == IDENTIFY[self._step]:
             self._step += 1
             self._check_identified()
@@ -470,7 +486,7 @@ class MspFcLink:
 
     def rc_payload(self, cmd) -> bytes:
         """MSP_SET_RAW_RC for ``cmd`` in the FC's raw channel order."""
-        ch = [_STICK_MIN] * self._channels
+        ch = [STICK_MIN] * self._channels
         flying = cmd.armed and self.armed and cmd.throttle > 0
         ch[0], ch[1], ch[2], ch[3] = self.sticks.encode(cmd, flying, self.attitude.yaw)
         if self._aux_angle is not None and 4 + self._aux_angle[0] < self._channels:
@@ -509,10 +525,6 @@ def _mean_reply(cycle: tuple[int, ...] = POLL_CYCLE) -> float:
     return sum(_V1_OVERHEAD + _REPLY_PAYLOAD[c] for c in cycle) / len(cycle)
 
 
-def _stick(us: int) -> int:
-    return _STICK_MIN if us < _STICK_MIN else _STICK_MAX if us > _STICK_MAX else us
-
-
 def _aux_channels(ranges) -> tuple[tuple[int, int, int] | None, tuple[int, int] | None]:
     """(aux index, on µs, off µs) of the ARM range and (aux index, on µs) of ANGLE's, from
     MSP_MODE_RANGES (unused slots have start = end)."""
@@ -524,7 +536,7 @@ def _aux_channels(ranges) -> tuple[tuple[int, int, int] | None, tuple[int, int] 
         lo, hi = msp.step_to_us(start), msp.step_to_us(end)
         on = (lo + hi) // 2
         if r["permanentId"] == BOX_ARM and arm is None:
-            off = _STICK_MIN if not lo <= _STICK_MIN <= hi else _STICK_MAX
+            off = STICK_MIN if not lo <= STICK_MIN <= hi else STICK_MAX
             arm = (r["auxChannelIndex"], on, off)
         elif r["permanentId"] == BOX_ANGLE and angle is None:
             angle = (r["auxChannelIndex"], on)

@@ -24,11 +24,11 @@ Out (ESP32 → FC)
   ``fc.rc_channels`` channels in AETR order (ArduPilot's default RCMAP, INAV's default map):
   ch1 roll, ch2 pitch, ch3 throttle, ch4 yaw, ch5 AUX1 the arm switch (1900 µs on, 1000 µs
   off), ch6 AUX2 the angle-mode switch (1900 µs, always on), other AUX channels 1000 µs,
-  channels 9..18 "ignore". The sticks are MspFcLink's: roll µs = 1500 + 500·φ_sp/limit,
-  pitch µs = 1500 − 500·θ_sp/limit (stick up is nose down), yaw µs = 1500 +
-  500·r/``fc.yaw_rate_max`` with r = ``fc.yaw_p``·wrap(ψ_sp − ψ), throttle µs = mincheck +
-  (2000 − mincheck)·(u − idle)/(1 − idle) armed and flying, else 1000 (all held to
-  1000..2000).
+  channels 9..18 "ignore". The sticks are :class:`firmware_ref.sticks.Sticks`, linear (MAVLink
+  does not say the FC's curves): roll µs = 1500 + 500·φ_sp/limit, pitch µs = 1500 −
+  500·θ_sp/limit (stick up is nose down), yaw µs = 1500 + 500·r/``fc.yaw_rate_max`` with r =
+  ``fc.yaw_p``·wrap(ψ_sp − ψ), throttle µs = mincheck + (2000 − mincheck)·(u − idle)/(1 −
+  idle) armed and flying, else 1000 (all held to 1000..2000).
 
 The FC set-up this assumes: ARM on AUX1 and the self-levelling mode (INAV ANGLE, ArduPilot
 STABILIZE) on AUX2 at 1900 µs, the sticks' ranges 1000..2000 µs, RC overrides accepted
@@ -57,8 +57,9 @@ MAVLink telemetry rates).
 - SCALED_IMU: xacc, yacc, zacc (mG) are taken as the specific force in FRD, which is how
   ArduPilot reports them (level and still: zacc = −1000 mG), so ``sensors.ax, ay, az`` =
   acc·g/1000 with no sign change (the firmware's Sensors are FRD specific force too). An FC
-  that reports the other sign would need it flipped here. The gyro fields are not used
-  (as with MSP: the FC runs the rate loops).
+  that reports the other sign would need it flipped here. A sample with a contact's force
+  is kept out of the position filters as over MSP (``fc_link.ContactGate``). The gyro
+  fields are not used (as with MSP: the FC runs the rate loops).
 - SYS_STATUS: voltage_battery (mV) becomes ``battery_v`` and ``sensors.battery_v`` (Q16 V);
   UINT16_MAX (the spec's "not sent") and 0 (no sensor) become
   ``commander.BATTERY_UNMONITORED``.
@@ -89,9 +90,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_ref import fixed as fx
 from firmware_ref.commander import BATTERY_UNMONITORED
-from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, FcAttitude, Sticks
+from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, ContactGate, FcAttitude
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
+from firmware_ref.sticks import Sticks
 from protocol import mavlink as mav
 
 __all__ = [
@@ -165,6 +167,7 @@ class MavlinkFcLink:
         self.codec = mav.MavlinkCodec(GCS_SYSTEM_ID, COMPONENT_ID)
         self._channels = p["fc.rc_channels"]
         self.sticks = Sticks(p)
+        self.contact = ContactGate(p)
         self._g = fx.from_float(p["vehicle.gravity"])
         self._lost_us = p["fc.lost_ms"] * 1000
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
@@ -261,9 +264,10 @@ class MavlinkFcLink:
             self.attitude.set_fc(fx.from_float(msg.roll), fx.from_float(msg.pitch))
         elif name == "SCALED_IMU":
             g = self._g
-            sensors.ax = fx.muldiv(msg.xacc, g, 1000)
-            sensors.ay = fx.muldiv(msg.yacc, g, 1000)
-            sensors.az = fx.muldiv(msg.zacc, g, 1000)
+            ax, ay = fx.muldiv(msg.xacc, g, 1000), fx.muldiv(msg.yacc, g, 1000)
+            if self.contact.free_flight(ax, ay, sensors):  # as the MSP link (fc_link.py)
+                sensors.ax, sensors.ay = ax, ay
+                sensors.az = fx.muldiv(msg.zacc, g, 1000)
         elif name == "SERVO_OUTPUT_RAW":  # the FC's motor outputs (ArduPilot streams them)
             self.motor_us = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
         elif name == "SYS_STATUS":

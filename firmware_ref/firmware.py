@@ -66,6 +66,7 @@ class Sensors:
     """
 
     __slots__ = (
+        "acc_contact",
         "ax",
         "ay",
         "az",
@@ -93,6 +94,7 @@ class Sensors:
         self.p = self.q = self.r = 0
         self.ax = self.ay = 0
         self.az = -gravity  # level and still
+        self.acc_contact = False  # an FC link saw a contact force since the last GNSS fix
         self.mag = (fx.ONE, 0, 0)
         self.mag_new = False
         self.baro_z = 0
@@ -245,7 +247,12 @@ class Firmware:
             m.gnss_new = False
             if m.gnss_ok:
                 fix, vel = (m.gnss_n, m.gnss_e), (m.gnss_vn, m.gnss_ve)
-        st.pos_n, st.pos_e, st.vel_n, st.vel_e = self.horizontal.update(acc_n, acc_e, fix, vel)
+        reset = False
+        if vel is not None and m.acc_contact:
+            reset, m.acc_contact = True, False  # a contact since the last fix: GNSS velocity
+        st.pos_n, st.pos_e, st.vel_n, st.vel_e = self.horizontal.update(
+            acc_n, acc_e, fix, vel, reset_vel=reset
+        )
         st.yaw = att.yaw
 
     def decide(self, now_us: int) -> None:

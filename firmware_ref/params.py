@@ -213,14 +213,21 @@ _ALL = [
     _p("fc.request_share", 0.8, "1", 0.1, 1.0, "chosen: requests/s at most this × msp_rate_hz"),
     _p("fc.line_share", 0.5, "1", 0.1, 1.0, "chosen: bytes/s at most this × baud/10"),
     _p("fc.rc_channels", 8, "channels", 5, 18, "AETR + AUX1..4 (MSP_SET_RAW_RC ≤ 18, §3.2)"),
-    _p("fc.angle_limit", 60.0 * DEG, "rad", 5.0 * DEG, 90.0 * DEG, "Betaflight angle_limit 60°"),
+    _p(
+        "fc.angle_limit",
+        60.0 * DEG,
+        "rad",
+        5.0 * DEG,
+        90.0 * DEG,
+        "full stick's angle until a Betaflight reports its angle_limit (default 60°)",
+    ),
     _p(
         "fc.yaw_rate_max",
         200.0 * DEG,
         "rad/s",
         10.0 * DEG,
         2000.0 * DEG,
-        "FC rates: full yaw stick",
+        "full yaw stick, linear, until a Betaflight reports its rates (MSP_RC_TUNING)",
     ),
     _p(
         "fc.yaw_p",
@@ -242,6 +249,14 @@ _ALL = [
     ),
     _p("fc.scale_tolerance", 0.03, "ratio", 0.005, 0.2, "chosen: 1 g at rest within 3 %"),
     _p("fc.scale_samples", 8, "samples", 2, 100, "chosen: MSP_RAW_IMU replies at rest (~0.7 s)"),
+    _p(
+        "fc.contact_acc",
+        8.0,
+        "m/s²",
+        1.0,
+        100.0,
+        "chosen: body-horizontal specific force above this is a contact (free flight: drag only)",
+    ),
     _p("fc.poll_motors", False, "bool", 0, 1, "poll MSP_MOTOR (a bench run against a real FC)"),
     _p(
         "fc.reply_timeout_ms",

@@ -733,7 +733,11 @@ class ConsoleApp(App[int], inherit_bindings=False):
     def refresh_view(self) -> None:
         """Redraw the drone table and the status line from the fleet (the timer does this
         every ``refresh_interval``)."""
-        table = self.query_one("#drones", DataTable)
+        try:
+            table = self.query_one("#drones", DataTable)
+            status = self.query_one("#status", Static)
+        except NoMatches:  # the app is closing: its widgets went before a timer's last call
+            return
         now = self.gs.clock()
         added = False
         for row in self.gs.fleet.table(now):
@@ -759,7 +763,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self._table_rows.discard(gone)
         if added:
             table.sort("id")
-        self.query_one("#status", Static).update(self._status_line())
+        status.update(self._status_line())
 
     def _status_line(self) -> Text:
         link, fleet = self.gs.link, self.gs.fleet

@@ -56,6 +56,13 @@ MSP_ATTITUDE 108          >      roll, pitch (0.1°), yaw (whole degrees 0–359
 MSP_ALTITUDE 109          >      altitude (i32 cm), vario (i16 cm/s)
 MSP_ANALOG 110            >      legacyBatteryVoltage (0.1 V), mAhDrawn (mAh), rssi (0–1023),
                                  amperage (i16, 0.01 A) [, batteryVoltage (0.01 V)]
+MSP_RC_TUNING 111         >      the rate profile: rcRate/rcExpo/rate Roll, Pitch, Yaw (CLI
+                                 units), tpaRate, thrMid8, thrExpo8, tpaBreakpoint
+                                 [, throttleLimitType, throttleLimitPercent]
+                                 [, rateLimitRoll/Pitch/Yaw (°/s)] [, ratesType]
+                                 [, thrHover8]; meaning: ``protocol.betaflight_rates``
+MSP_PID_ADVANCED 94       >      the first 18 bytes, up to levelAngleLimit (°); the rest in
+                                 ``trailing``
 MSP_BOXNAMES 116          >      boxNames: list of str (";"-terminated on the wire)
 MSP_BOXIDS 119            >      permanentIds: list of box permanent ids (``BOX_NAMES``)
 MSP_UID 160               >      uid: 3 × u32
@@ -177,6 +184,7 @@ MSP_SET_RX_MAP = 65
 MSP_REBOOT = 68
 MSP_DATAFLASH_SUMMARY = 70
 MSP_DATAFLASH_READ = 71
+MSP_PID_ADVANCED = 94
 MSP_CAMERA_CONTROL = 98
 MSP_SET_ARMING_DISABLED = 99
 MSP_STATUS = 101
@@ -1067,6 +1075,58 @@ _add(
             ("amperage", "i16"),
         ],
         [[("batteryVoltage", "u16")]],
+    ),
+)
+_add(
+    MSP_RC_TUNING,
+    _Fields(
+        "MSP_RC_TUNING",
+        DIR_REPLY,
+        [
+            ("rcRateRoll", "u8"),
+            ("rcExpoRoll", "u8"),
+            ("rateRoll", "u8"),
+            ("ratePitch", "u8"),
+            ("rateYaw", "u8"),
+            ("tpaRate", "u8"),  # 0 since 4.3 (TPA moved to the PID profile)
+            ("thrMid8", "u8"),
+            ("thrExpo8", "u8"),
+            ("tpaBreakpoint", "u16"),  # 0 since 4.3
+            ("rcExpoYaw", "u8"),
+            ("rcRateYaw", "u8"),
+            ("rcRatePitch", "u8"),
+            ("rcExpoPitch", "u8"),
+        ],
+        [
+            [("throttleLimitType", "u8"), ("throttleLimitPercent", "u8")],  # API 1.41
+            [("rateLimitRoll", "u16"), ("rateLimitPitch", "u16"), ("rateLimitYaw", "u16")],
+            [("ratesType", "u8")],  # API 1.43
+            [("thrHover8", "u8")],  # API 1.47
+        ],
+        trailing=True,
+    ),
+)
+_add(
+    MSP_PID_ADVANCED,
+    _Fields(
+        "MSP_PID_ADVANCED",
+        DIR_REPLY,
+        [
+            ("reserved0", "u16"),
+            ("reserved1", "u16"),
+            ("yawPLimit", "u16"),  # 0: was pidProfile.yaw_p_limit
+            ("reserved2", "u8"),
+            ("vbatPidCompensation", "u8"),  # 0
+            ("feedforwardTransition", "u8"),
+            ("dtermSetpointWeightLow", "u8"),  # 0
+            ("reserved3", "u8"),
+            ("reserved4", "u8"),
+            ("reserved5", "u8"),
+            ("rateAccelLimit", "u16"),
+            ("yawRateAccelLimit", "u16"),
+            ("levelAngleLimit", "u8"),  # angle_limit, °
+        ],
+        trailing=True,
     ),
 )
 _add(MSP_BOXNAMES, _BoxNames())

@@ -84,6 +84,14 @@ What is modelled
   gyro from 0 at boot); ``firmware_ref.control.AttitudeController``'s roll and pitch PIDs
   at 500 Hz and ``RateController`` at 1 kHz with the gains of ``firmware_ref.params.Params``;
   the yaw stick is a rate setpoint (Betaflight's angle mode levels roll and pitch only).
+- **Sticks** (``fc/rc.c``, ``flight/pid.c``): each stick's deflection through the rate
+  profile's curve (``rates``: Betaflight's default ACTUAL, 70 °/s at the centre, 670 °/s at
+  full stick) gives the acro and yaw rates; angle mode's angle is ``angle_limit_deg`` times
+  the deflection up to 4.4 and times the curve over its full-stick rate from 4.5, as
+  Betaflight. MSP_RC_TUNING and MSP_PID_ADVANCED report them. Over MAVLink the sticks are
+  those of the FCs that speak it (ArduPilot's STABILIZE, INAV's ANGLE): the angle
+  ``angle_limit_deg`` times the deflection, rates 200 °/s times it (``MAVLINK_STICK_RATES``);
+  ``rates`` is not used.
 - **Motors**: ``firmware_ref.mixer.mix`` in thesis order (m1 front-left, m2 front-right,
   m3 rear-right, m4 rear-left) over the armed output range [idle, 1]: collective
   u = idle + (1 − idle)·clamp((µs − 1050)/950, 0, 1) with idle 0.055 (DShot idle 5.5 %),
@@ -93,17 +101,21 @@ What is modelled
   1000 + 1000·u (µs-like), 0 for motors 5–8.
 
 Telemetry units: MSP_ATTITUDE roll and pitch in 0.1° (pitch positive nose down), yaw whole
-degrees 0–359 (heading = the estimate's ψ); MSP_RAW_IMU acc as the variant sends it for the
-configured sensor (``acc_1g``: an MPU6000's 2048 per g raw from 4.5, 2048 / 4 = 512 in 4.4;
-SITL's 256 either way), gyro in raw LSB (16.4 per °/s: ``gyroRateDps`` divides by the
+degrees 0–359 (heading = the estimate's ψ); MSP_RAW_IMU acc after Betaflight's accelerometer
+low-pass (``acc_lpf_hz``, a PT2 at 25 Hz by default, run every tick: ``sensors/
+acceleration.c``, 4.5 and master), as the variant sends it for the configured sensor
+(``acc_1g``: an MPU6000's 2048 per g raw from 4.5, 2048 / 4 = 512 in 4.4; SITL's 256 either
+way), gyro in raw LSB (16.4 per °/s: ``gyroRateDps`` divides by the
 sensor's scale in every version), mag 0 (protocol.msp documents each); MSP_ANALOG from the
 battery the runner passes to ``step`` (0 V with ``battery_sensor`` off, as SITL).
 
 Simplifications against real Betaflight
 ---------------------------------------
-- Rates: linear sticks, no RC rates/expo/super rate, no RC smoothing or feed-forward; no
-  gyro/D-term filters, anti-gravity, TPA, I-term relax; the thesis's PIDs instead of
-  Betaflight's. Airmode off: at low throttle motors idle and the loops reset.
+- Rates: the rate profile's curves and, from 4.5, angle mode through them
+  (``protocol.betaflight_rates``), but no RC smoothing or feed-forward; no gyro/D-term
+  filters, anti-gravity, TPA, I-term relax; the thesis's PIDs instead of Betaflight's.
+  MSP_PID_ADVANCED carries ``angle_limit``; its other fields are zeros. Airmode off: at
+  low throttle motors idle and the loops reset.
 - Failsafe: stage 1 starts at 150 ms with centred sticks and held throttle (Betaflight
   holds every channel for 300 ms first, then applies ``rxfail`` values, whose default for
   throttle is low, not hold); AUTO-LAND only (no DROP, no GPS rescue, no BOXFAILSAFE
@@ -149,6 +161,15 @@ from firmware_ref.estimation import make_attitude_estimator
 from firmware_ref.mixer import mix
 from firmware_ref.params import Params
 from protocol import msp
+from protocol.betaflight_rates import (
+    DEFAULT_ANGLE_LIMIT_DEG,
+    DEFAULT_RATES,
+    RATES_TYPE_ACTUAL,
+    AxisRates,
+    angle_fraction,
+    angle_from_setpoint,
+    rc_tuning_fields,
+)
 from protocol.mavlink import MavlinkCodec, RcOverride, rc_override_channels
 from protocol.mavlink import attitude as mav_attitude
 from protocol.mavlink import heartbeat as mav_heartbeat
@@ -192,6 +213,9 @@ CPU_TEMP_C = 40  # an F411 at the bench; the MCU's sensor is not modelled
 PID_PROFILE_COUNT = 4  # 4.5 and master
 CONTROL_RATE_PROFILE_COUNT = 4
 BATTERY_PROFILE_COUNT = 3  # master (API 1.48+)
+# ACTUAL with the centre rate equal to the full-stick rate is a straight line: 200 °/s
+MAVLINK_STICK_RATES = AxisRates(RATES_TYPE_ACTUAL, rc_rate=20, rate=20, expo=0)
+PID_ADVANCED_TAIL = 43  # MSP_PID_ADVANCED bytes after levelAngleLimit (master: 61 in all)
 
 # arming-disable flags shared by 4.5 and master (fc/runtime_config.h, protocols.md §1.6)
 ARMING_DISABLED_FAILSAFE = 1 << 1
@@ -312,9 +336,9 @@ class F411Config:
     msp_rate_hz: float = 100.0  # serial_update_rate_hz
     rx_buffer: int = 256  # bytes (F4 UART RX ring)
     boot_grace_s: float = 5.0  # pwr_on_arm_grace
-    angle_limit_deg: float = 60.0  # angle mode: full stick
-    yaw_rate_max_dps: float = 200.0  # full yaw stick
-    acro_rate_max_dps: float = 200.0  # full roll/pitch stick without ANGLE
+    angle_limit_deg: int = DEFAULT_ANGLE_LIMIT_DEG  # angle_limit (10..90)
+    # the rate profile, roll, pitch, yaw (Betaflight's defaults: ACTUAL 70 / 670 °/s)
+    rates: tuple[AxisRates, AxisRates, AxisRates] = (DEFAULT_RATES,) * 3
     motor_idle: float = 0.055  # dshot_idle_value 5.5 %
     mincheck_us: int = 1050  # min_check
     rx_min_us: int = 885  # rx_min_usec: valid pulse range
@@ -332,6 +356,8 @@ class F411Config:
     imu_noise_scale: float = 1.0  # × table 4.1 amplitudes
     # the accelerometer's acc_1G: 2048 (MPU6000 at ±16 g), 256 (SITL's virtual sensor)
     acc_1g: int = 2048
+    # acc_lpf_hz: Betaflight's PT2 on accADC at the sample rate, before MSP_RAW_IMU (0: off)
+    acc_lpf_hz: float = 25.0
     battery_sensor: bool = True  # False: no voltage divider (SITL): MSP_ANALOG reports 0 V
     attitude_tau_s: float | None = 4.0  # 1 / imu_dcm_kp (0.25 /s, armed)
     angle_every: int = 2  # ticks per angle-loop update (500 Hz)
@@ -362,11 +388,11 @@ class F411Config:
         for name, v in ids:
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
                 raise ValueError(f"F411 config {name}: {v!r} is not a MAVLink id 1..255")
-        positive = ("msp_rate_hz", "angle_limit_deg", "yaw_rate_max_dps", "acro_rate_max_dps",
-                    "failsafe_delay_s", "landing_jolt_g", "mav_heartbeat_hz", "mav_attitude_hz",
-                    "mav_imu_hz", "mav_sys_status_hz")  # fmt: skip
+        positive = ("msp_rate_hz", "failsafe_delay_s", "landing_jolt_g", "mav_heartbeat_hz",
+                    "mav_attitude_hz", "mav_imu_hz", "mav_sys_status_hz")  # fmt: skip
         non_negative = ("boot_grace_s", "failsafe_recovery_delay_s", "failsafe_off_delay_s",
-                        "failsafe_throttle_low_delay_s", "imu_noise_scale")  # fmt: skip
+                        "failsafe_throttle_low_delay_s", "imu_noise_scale",
+                        "acc_lpf_hz")  # fmt: skip
         for name in positive + non_negative:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -374,6 +400,13 @@ class F411Config:
             if v <= 0 if name in positive else v < 0:
                 kind = "positive" if name in positive else "non-negative"
                 raise ValueError(f"F411 config {name}: must be {kind}, got {v!r}")
+        a = self.angle_limit_deg
+        if isinstance(a, bool) or not isinstance(a, int) or not 10 <= a <= 90:
+            raise ValueError(f"F411 config angle_limit_deg: {a!r} is not an int 10..90")
+        if len(self.rates) != 3 or not all(isinstance(r, AxisRates) for r in self.rates):
+            raise ValueError(f"F411 config rates: {self.rates!r} is not 3 AxisRates")
+        if len({r.rates_type for r in self.rates}) != 1:
+            raise ValueError("F411 config rates: one rates_type for all axes")
         if self.acc_1g not in (256, 512, 1024, 2048, 4096):
             raise ValueError(f"F411 config acc_1g: {self.acc_1g!r} is not a sensor scale")
         if not 0.0 <= self.motor_idle < 1.0:
@@ -532,6 +565,14 @@ class VirtualF411:
         wii = 1 if self.variant.raw_acc else (8 if a1g > 2048 else 4 if a1g > 1024 else
                                                2 if a1g >= 512 else 1)  # fmt: skip
         self._acc_out = a1g / Mpu6000.ACC_LSB_PER_G / wii
+        # pt2FilterGain: a PT1 gain at f·1.553773974 (the −3 dB correction), then two stages
+        if cfg.acc_lpf_hz > 0:
+            omega = 2.0 * math.pi * cfg.acc_lpf_hz * 1.553773974 * tick_us * 1e-6
+            self._acc_lpf_k = omega / (omega + 1.0)
+        else:
+            self._acc_lpf_k = 1.0
+        g1 = float(Mpu6000.ACC_LSB_PER_G)  # level at rest, chip LSB
+        self._acc_lpf = [[0.0, 0.0, g1], [0.0, 0.0, g1]]  # stage 1, stage 2
         est_dt = tick_us * cfg.attitude_every
         est_params = params
         if cfg.attitude_tau_s is not None:
@@ -546,8 +587,12 @@ class VirtualF411:
         self._angle_every = cfg.angle_every
         self._cos_small = math.cos(cfg.small_angle_deg * _DEG)
         self._angle_limit = cfg.angle_limit_deg * _DEG
-        self._yaw_rate_max = cfg.yaw_rate_max_dps * _DEG
-        self._acro_rate_max = cfg.acro_rate_max_dps * _DEG
+        if cfg.protocol == "mavlink":  # a MAVLink FC's sticks: linear (see the module doc)
+            self._rates = (MAVLINK_STICK_RATES,) * 3
+            self._angle_from_setpoint = False
+        else:
+            self._rates = cfg.rates
+            self._angle_from_setpoint = angle_from_setpoint(self.variant.api_version[1:])
         self._arm_ranges = [r for r in cfg.mode_ranges if r[0] == msp.BOX_IDS["ARM"]]
         self._angle_ranges = [r for r in cfg.mode_ranges if r[0] == msp.BOX_IDS["ANGLE"]]
         self._box_bit = {box: 1 << i for i, box in enumerate(cfg.boxes)}
@@ -571,6 +616,8 @@ class VirtualF411:
             msp.MSP_BOXNAMES: self._boxnames,
             msp.MSP_MODE_RANGES: self._mode_ranges,
             msp.MSP_RX_MAP: self._rx_map,
+            msp.MSP_RC_TUNING: self._rc_tuning,
+            msp.MSP_PID_ADVANCED: self._pid_advanced,
             msp.MSP_STATUS: self._status,
             msp.MSP_STATUS_EX: self._status_ex,
             msp.MSP_RAW_IMU: self._raw_imu,
@@ -673,6 +720,11 @@ class VirtualF411:
         self._battery = battery  # read by MSP_ANALOG, within this call
         imu = self.imu
         imu.sample(rates_body, specific_force_body)
+        a, k = imu.acc, self._acc_lpf_k
+        s1, s2 = self._acc_lpf
+        for i in (0, 1, 2):
+            s1[i] += k * (a[i] - s1[i])
+            s2[i] += k * (s1[i] - s2[i])
         data = self.uart.read(4096)
         if data:
             self._receive(data)
@@ -1029,6 +1081,27 @@ class VirtualF411:
     def _rx_map(self, frame: MspFrame) -> bytes:
         return encode_payload(msp.MSP_RX_MAP, rcmap=list(self.config.rcmap))
 
+    def _rc_tuning(self, frame: MspFrame) -> bytes:
+        fields = rc_tuning_fields(*self.config.rates)
+        if self.variant.api_version[1:] < (1, 47):
+            del fields["thrHover8"]  # added in API 1.47
+        return encode_payload(msp.MSP_RC_TUNING, **fields)
+
+    def _pid_advanced(self, frame: MspFrame) -> bytes:
+        zeros = dict.fromkeys(
+            ("reserved0", "reserved1", "yawPLimit", "reserved2", "vbatPidCompensation",
+             "dtermSetpointWeightLow", "reserved3", "reserved4", "reserved5"), 0,
+        )  # fmt: skip
+        return encode_payload(
+            msp.MSP_PID_ADVANCED,
+            **zeros,
+            feedforwardTransition=0,
+            rateAccelLimit=0,
+            yawRateAccelLimit=0,
+            levelAngleLimit=self.config.angle_limit_deg,
+            trailing=bytes(PID_ADVANCED_TAIL),
+        )
+
     def _status_fields(self) -> dict[str, Any]:
         flags = self.flight_mode_flags
         n_boxes = len(self.config.boxes)
@@ -1064,9 +1137,9 @@ class VirtualF411:
         )
 
     def _raw_imu(self, frame: MspFrame) -> bytes:
-        # accADC at the configured sensor's acc_1G, then (up to 4.4) / the MultiWii scale;
-        # the gyro as gyroRateDps(): raw LSB in every version (protocol.msp, MSP_RAW_IMU)
-        acc = [round(a * self._acc_out) for a in self.imu.acc]
+        # accADC (after acc_lpf_hz) at the configured sensor's acc_1G, then (up to 4.4) / the
+        # MultiWii scale; the gyro as gyroRateDps(): raw LSB in every version (protocol.msp)
+        acc = [round(a * self._acc_out) for a in self._acc_lpf[1]]
         return encode_payload(msp.MSP_RAW_IMU, acc=acc, gyro=list(self.imu.gyro), mag=[0, 0, 0])
 
     def _attitude(self, frame: MspFrame) -> bytes:
@@ -1178,10 +1251,17 @@ class VirtualF411:
         self._arm_box = _box_active(self._arm_ranges, rc)
         self._angle_box = _box_active(self._angle_ranges, rc)
         d_roll, d_pitch, d_yaw = _stick(rc[ROLL]), _stick(rc[PITCH]), _stick(rc[YAW])
-        yaw_rate = d_yaw * self._yaw_rate_max
-        # (roll, pitch) in angle mode (angles) and in acro (rates), the yaw rate
-        angle, acro = self._angle_limit, self._acro_rate_max
-        sticks = (d_roll * angle, -d_pitch * angle, d_roll * acro, -d_pitch * acro, yaw_rate)
+        # (roll, pitch) in angle mode (angles) and in acro (rates), the yaw rate: the rate
+        # curves (rc.c) and, from 4.5, the angle through them (pid.c pidLevel)
+        r_rates, p_rates, y_rates = self._rates
+        angle, from_sp = self._angle_limit, self._angle_from_setpoint
+        sticks = (
+            angle * angle_fraction(r_rates, d_roll, from_sp),
+            -angle * angle_fraction(p_rates, d_pitch, from_sp),
+            r_rates.setpoint(d_roll) * _DEG,
+            -p_rates.setpoint(d_pitch) * _DEG,
+            y_rates.setpoint(d_yaw) * _DEG,
+        )
         self._sticks = sticks
         self._sp_q = tuple(_floor(v * _Q + 0.5) for v in sticks)
         thr_us = rc[THROTTLE]
@@ -1343,6 +1423,12 @@ class VirtualF411:
         """Names of the boxes whose flight-mode bit is set, in BOXIDS order."""
         flags = self.flight_mode_flags
         return [msp.BOX_NAMES[b] for i, b in enumerate(self.config.boxes) if flags >> i & 1]
+
+    @property
+    def acc_filtered(self) -> tuple[float, float, float]:
+        """accADC after ``acc_lpf_hz`` (chip LSB, FLU): what MSP_RAW_IMU scales and sends."""
+        x, y, z = self._acc_lpf[1]
+        return x, y, z
 
     @property
     def attitude(self) -> tuple[float, float, float]:

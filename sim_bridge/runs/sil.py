@@ -511,15 +511,19 @@ def _flight_metrics(series, armed_ticks: int, top_m: float, params: Params) -> d
     """Whether the run flew: ``armed_s`` (time the FC was armed, or with the inline FC the
     command), ``airborne`` (the gear ``AIRBORNE_M`` above the ground at some point),
     ``max_altitude_m`` (of the gear), ``reached_setpoint`` (in flight, within
-    ``cmd.waypoint_radius`` of the setpoint at some sample)."""
+    ``cmd.waypoint_radius`` of the setpoint at some sample), ``landed`` (it flew and ends on
+    the ground, LANDED or DISARMED)."""
     flying = np.isin(series["mode"], [int(m) for m in FLYING_MODES])
     err = np.abs(series["z"] - series["sp_z"])
     reached = bool(np.any(flying & (err <= params["cmd.waypoint_radius"])))
+    on_ground = series["z"][-1] - series["z"].max() > -TOUCHDOWN_M if len(series["z"]) else True
+    landed = bool(on_ground and series["mode"][-1] in (int(Mode.LANDED), int(Mode.DISARMED)))
     return {
         "armed_s": round(armed_ticks * TICK_US * 1e-6, 3),
         "airborne": bool(top_m > AIRBORNE_M),
         "max_altitude_m": round(top_m, 3),
         "reached_setpoint": reached,
+        "landed": bool(top_m > AIRBORNE_M) and landed,  # flew, and ended on the ground
     }
 
 

@@ -810,6 +810,33 @@ def test_horizontal_filter_runs_both_axes():
         assert out == (pn, pe, vn, ve)
 
 
+def test_a_velocity_reset_takes_the_gnss_velocity_of_the_fix_time_whole():
+    """After a contact the next fix's velocity replaces the estimate's: the state the GNSS
+    delay ago becomes that velocity and the present moves with it (what was integrated since
+    stays)."""
+    params = Params()
+    axis = est.PositionAxis(params, 10_000)  # 100 Hz, est.gnss_delay_ms of history
+    axis.update(0, q16(0.0), q16(2.0))  # the first fix sets the state: 2 m/s
+    for _ in range(50):
+        axis.update(0)
+    assert fx.to_float(axis.vel) == pytest.approx(2.0, abs=1e-3)
+    for _ in range(axis.delay_steps + 5):  # −3 m/s² since just before the fix's time
+        axis.update(q16(-3.0))
+    since = axis.delay_steps * 0.01  # the updates after the fix's state, this one included
+    v_now = fx.to_float(axis.vel)
+    # a normal fix moves the velocity a little toward −1 m/s; a reset takes it whole
+    gentle = est.PositionAxis(params, 10_000)
+    gentle.update(0, q16(0.0), q16(2.0))
+    for _ in range(50):
+        gentle.update(0)
+    for _ in range(axis.delay_steps + 5):
+        gentle.update(q16(-3.0))
+    _p, v_gentle = gentle.update(q16(-3.0), q16(1.0), q16(-1.0))
+    _p, v_reset = axis.update(q16(-3.0), q16(1.0), q16(-1.0), reset_vel=True)
+    assert fx.to_float(v_reset) == pytest.approx(-1.0 - 3.0 * since, abs=2e-3)
+    assert fx.to_float(v_gentle) > fx.to_float(v_reset) + 0.5 and v_now > 1.0
+
+
 def test_accel_ned_rotates_specific_force_and_adds_gravity():
     rng = random.Random(14)
     for _ in range(2000):

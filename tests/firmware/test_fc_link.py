@@ -11,8 +11,20 @@ from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_IMU_SCALE, FC_LINK_LOST, 
 from firmware_ref.firmware import FcCommand, Sensors
 from firmware_ref.params import Params
 from protocol import msp
+from protocol.betaflight_rates import (
+    DEFAULT_RATES,
+    RATES_TYPE_BETAFLIGHT,
+    AxisRates,
+    rc_tuning_fields,
+)
 from sim_bridge.devices.uart import UartLink
 from sim_bridge.world.clock import SimClock
+
+# MSP_PID_ADVANCED's payload as stock Betaflight SITL (master 301d01a, defaults) sent it here
+SITL_PID_ADVANCED = bytes.fromhex(
+    "00000000000000000000000000000000003c000000500000000000010100050078007d00780000282e0000"
+    "2300000f64000001410f5a0700000141460528"
+)
 
 # Betaflight 4.5-like answers (protocols.md §3): ARM on AUX1 1700–2100, ANGLE on AUX2 1300–1700
 BOXIDS = [0, 1, 2, 5, 3, 6, 27, 11]
@@ -25,7 +37,8 @@ RANGES = [
 class ScriptedFc:
     """Answers every request at once (no processing-rate model: that is the virtual F411's)."""
 
-    def __init__(self, uart, rcmap=(0, 1, 3, 2, 4, 5, 6, 7), silent=(), api=(1, 46)):
+    def __init__(self, uart, rcmap=(0, 1, 3, 2, 4, 5, 6, 7), silent=(), api=(1, 46),
+                 rates=None, angle_limit=60, variant=b"BTFL"):  # fmt: skip
         self.uart = uart
         self.parser = msp.MspParser.for_flight_controller()
         self.rcmap = list(rcmap)
@@ -40,6 +53,9 @@ class ScriptedFc:
         self.api = api
         self.battery_cv = 784  # 0.01 V
         self.boxids = list(BOXIDS)
+        self.rates = rates  # (roll, pitch, yaw) AxisRates; None: MSP_RC_TUNING unknown
+        self.angle_limit = angle_limit  # None: MSP_PID_ADVANCED unknown
+        self.variant = variant
 
     def status(self):
         modes = (1 << self.boxids.index(0) if self.armed else 0) | 1 << self.boxids.index(1)
@@ -64,7 +80,7 @@ class ScriptedFc:
                     apiVersionMajor=self.api[0],
                     apiVersionMinor=self.api[1],
                 ),
-                msp.MSP_FC_VARIANT: lambda: b"BTFL",
+                msp.MSP_FC_VARIANT: lambda: self.variant,
                 msp.MSP_BOXIDS: lambda page=page: bytes(self.boxids[32 * page : 32 * page + 32]),
                 msp.MSP_MODE_RANGES: lambda: msp.encode_payload(
                     "MSP_MODE_RANGES", modeRanges=RANGES
@@ -89,6 +105,14 @@ class ScriptedFc:
                     batteryVoltage=self.battery_cv,
                 ),
             }
+            if self.rates is not None:
+                payload[msp.MSP_RC_TUNING] = lambda: msp.encode_payload(
+                    "MSP_RC_TUNING", **rc_tuning_fields(*self.rates)
+                )
+            if self.angle_limit is not None:
+                payload[msp.MSP_PID_ADVANCED] = lambda: (
+                    SITL_PID_ADVANCED[:17] + bytes((self.angle_limit,)) + SITL_PID_ADVANCED[18:]
+                )
             if f.cmd == msp.MSP_SET_RAW_RC:
                 self.rc = msp.internal_from_raw(f.fields["channels"], self.rcmap)
                 self.uart.write(msp.encode_response(msp.MSP_SET_RAW_RC))
@@ -124,7 +148,7 @@ def test_identification_learns_the_fc_then_sends_rc():
     _p, clock, link, fc, m = make()
     cmd = FcCommand()
     fly(clock, link, fc, m, cmd, 0.3)
-    assert fc.requests[:7] == [1, 2, 119, 34, 64, 101, 110]  # one at a time, in order
+    assert fc.requests[:9] == [1, 2, 119, 34, 64, 111, 94, 101, 110]  # one at a time, in order
     assert link.identified and link.api_version == (1, 46) and link.variant == "BTFL"
     assert link.box_ids == BOXIDS and link.rcmap == [0, 1, 3, 2, 4, 5, 6, 7]
     assert link.angle_mode and not link.armed
@@ -220,7 +244,7 @@ def test_the_default_budget_fits_betaflights_serial_task_and_the_line():
     assert b.line_load < 0.2  # 115200 baud carries 11,520 bytes/s
     # and what the link really sends over 10 s matches the budget
     fly(clock, link, fc, m, FcCommand(), 10.0)
-    n = len(fc.requests) - 7
+    n = len(fc.requests) - 9
     assert n / 10 == pytest.approx(b.requests_per_s, rel=0.02)
 
 
@@ -310,3 +334,84 @@ def test_boxids_are_read_page_by_page_from_an_fc_with_more_than_32_boxes():
     assert fc.requests[:4] == [msp.MSP_API_VERSION, msp.MSP_FC_VARIANT, msp.MSP_BOXIDS,
                                msp.MSP_BOXIDS]  # fmt: skip
     assert link.angle_mode  # MSP_STATUS's bit 35 is ANGLE's: found on the second page
+
+
+# -- the sticks through the FC's curves -----------------------------------------------------
+
+
+def _armed_link(**fc_kw):
+    p, clock, link, fc, m = make(**fc_kw)
+    cmd = FcCommand()
+    cmd.armed = 1
+    t = fly(clock, link, fc, m, cmd, 0.5)
+    fc.armed = True
+    t = fly(clock, link, fc, m, cmd, 0.3, t0=t + 1000)
+    assert link.armed
+    cmd.throttle = fx.from_float(0.30)
+    return p, clock, link, fc, cmd, t
+
+
+def _sticks_for(clock, link, fc, cmd, t):
+    link.send(t, cmd)
+    clock.set(t + 2000)
+    fc.serve()
+    return fc.rc[:4]
+
+
+def _actual_inverse(value):
+    """The deflection x ≥ 0 where Betaflight's default ACTUAL curve 70·x + 600·x·|x| (°/s)
+    reaches ``value``: the positive root of 600x² + 70x − value = 0."""
+    return (-70 + math.sqrt(70**2 + 4 * 600 * value)) / 1200
+
+
+def test_a_45_fc_takes_the_angle_through_its_rate_curve_and_the_sticks_invert_it():
+    _p, clock, link, fc, cmd, t = _armed_link(rates=(DEFAULT_RATES,) * 3)  # 4.5, ACTUAL 7/67/0
+    assert link.rates == (DEFAULT_RATES,) * 3
+    limit = math.radians(60)
+    cmd.roll = fx.from_float(0.1 * limit)  # 6°: 10 % of angle_limit = 67 °/s of the curve
+    cmd.pitch = fx.from_float(-0.5 * limit)  # 30° nose down: stick up
+    cmd.yaw = fx.from_float(0.1)  # 0.1 rad right of the heading: 0.2 rad/s = 11.46 °/s
+    r, pch, yaw, _thr = _sticks_for(clock, link, fc, cmd, t + 1000)
+    assert abs(r - (1500 + 500 * _actual_inverse(67.0))) <= 1  # 1640 µs, not 1550
+    assert abs(pch - (1500 + 500 * _actual_inverse(335.0))) <= 1
+    assert abs(yaw - (1500 + 500 * _actual_inverse(math.degrees(0.2)))) <= 1
+
+
+def test_a_44_fc_takes_the_angle_from_the_stick_but_the_yaw_rate_through_the_curve():
+    _p, clock, link, fc, cmd, t = _armed_link(api=(1, 45), rates=(DEFAULT_RATES,) * 3)
+    cmd.roll = fx.from_float(0.1 * math.radians(60))
+    cmd.yaw = fx.from_float(0.1)
+    r, _pch, yaw, _thr = _sticks_for(clock, link, fc, cmd, t + 1000)
+    assert abs(r - 1550) <= 1  # pidLevel: angle_limit · deflection
+    assert abs(yaw - (1500 + 500 * _actual_inverse(math.degrees(0.2)))) <= 1
+
+
+def test_the_angle_limit_comes_from_the_fc_and_other_rates_types_are_inverted_too():
+    bf = AxisRates(RATES_TYPE_BETAFLIGHT, rc_rate=100, rate=70, expo=0)  # 200x / (1 − 0.7|x|)
+    _p, clock, link, fc, cmd, t = _armed_link(rates=(bf,) * 3, angle_limit=45)
+    cmd.roll = fx.from_float(math.radians(9))  # 9° of 45°: a fifth of the full-stick rate
+    r, _pch, _yaw, _thr = _sticks_for(clock, link, fc, cmd, t + 1000)
+    target = 0.2 * 200 / 0.3  # °/s: 200x / (1 − 0.7x) = target  →  x = target / (200 + 0.7 target)
+    assert abs(r - (1500 + 500 * target / (200 + 0.7 * target))) <= 1
+
+
+def test_without_the_fcs_rates_or_from_another_firmware_the_sticks_stay_linear():
+    for kw in ({}, {"rates": (DEFAULT_RATES,) * 3, "variant": b"INAV"}):
+        p, clock, link, fc, cmd, t = _armed_link(**kw)
+        assert link.rates is None
+        cmd.roll = fx.from_float(0.1 * p["fc.angle_limit"])
+        r, _pch, _yaw, _thr = _sticks_for(clock, link, fc, cmd, t + 1000)
+        assert abs(r - 1550) <= 1
+
+
+def test_a_contacts_force_is_kept_out_and_the_next_fix_asked_for_the_velocity():
+    _p, clock, link, fc, m = make()
+    t = fly(clock, link, fc, m, FcCommand(), 1.0)  # the scale learned: 2048 per g
+    fc.acc = (round(0.3 * 2048), 0, 2048)  # 0.3 g forward: drag-sized, passed on
+    t = fly(clock, link, fc, m, FcCommand(), 0.5, t0=t + 1000)
+    assert fx.to_float(m.ax) == pytest.approx(0.3 * 9.81, abs=0.01) and not m.acc_contact
+    fc.acc = (-round(9.4 * 2048), round(0.5 * 2048), round(2.4 * 2048))  # a wall: 9.4 g back
+    t = fly(clock, link, fc, m, FcCommand(), 0.3, t0=t + 1000)
+    assert fx.to_float(m.ax) == pytest.approx(0.3 * 9.81, abs=0.01)  # the last free sample
+    assert fx.to_float(m.az) == pytest.approx(-9.81, abs=0.01)
+    assert m.acc_contact and link.contact.contacts >= 2  # every sample of it

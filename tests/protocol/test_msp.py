@@ -755,6 +755,48 @@ FIELD_STRATEGIES = {
         [],
     ),
     msp.MSP_BOXIDS: layered({"permanentIds": st.lists(u8, max_size=40)}, []),
+    msp.MSP_RC_TUNING: layered(
+        {
+            k: u8
+            for k in (
+                "rcRateRoll",
+                "rcExpoRoll",
+                "rateRoll",
+                "ratePitch",
+                "rateYaw",
+                "tpaRate",
+                "thrMid8",
+                "thrExpo8",
+            )
+        }
+        | {"tpaBreakpoint": u16}
+        | {k: u8 for k in ("rcExpoYaw", "rcRateYaw", "rcRatePitch", "rcExpoPitch")},
+        [
+            {"throttleLimitType": u8, "throttleLimitPercent": u8},
+            {"rateLimitRoll": u16, "rateLimitPitch": u16, "rateLimitYaw": u16},
+            {"ratesType": u8},
+            {"thrHover8": u8},
+        ],
+        trailing=True,
+    ),
+    msp.MSP_PID_ADVANCED: layered(
+        {k: u16 for k in ("reserved0", "reserved1", "yawPLimit")}
+        | {
+            k: u8
+            for k in (
+                "reserved2",
+                "vbatPidCompensation",
+                "feedforwardTransition",
+                "dtermSetpointWeightLow",
+                "reserved3",
+                "reserved4",
+                "reserved5",
+            )
+        }
+        | {"rateAccelLimit": u16, "yawRateAccelLimit": u16, "levelAngleLimit": u8},
+        [],
+        trailing=True,
+    ),
     msp.MSP_UID: layered({"uid": st.lists(u32, min_size=3, max_size=3)}, []),
     msp.MSP_SET_RAW_RC: layered({"channels": st.lists(u16, max_size=18)}, []),
     msp.MSP_SET_MOTOR: layered({"motor": st.lists(u16, max_size=8)}, []),
@@ -1034,6 +1076,11 @@ def test_yamspy_reads_our_reply_frames(yamspy_board, variant, cmd, payload):
     assert handler["messageIsJumboFrame"] == (variant == "v1" and len(payload) >= 255)
 
 
+# MSP_PID_ADVANCED after levelAngleLimit, as stock Betaflight SITL (master 301d01a) sent it
+SITL_PID_ADVANCED_TAIL = bytes.fromhex(
+    "000000500000000000010100050078007d00780000282e00002300000f64000001410f5a0700000141460528"
+)
+
 YAMSPY_LAYOUTS = [
     msp.MSP_API_VERSION,
     msp.MSP_FC_VARIANT,
@@ -1049,6 +1096,8 @@ YAMSPY_LAYOUTS = [
     msp.MSP_BOXIDS,
     msp.MSP_MODE_RANGES,
     msp.MSP_RX_MAP,
+    msp.MSP_RC_TUNING,
+    msp.MSP_PID_ADVANCED,
 ]
 
 
@@ -1061,6 +1110,13 @@ def yamspy_cases(draw):
     if cmd == msp.MSP_STATUS_EX:
         fields.setdefault("armingDisableFlagsCount", 30)
         fields.setdefault("armingDisableFlags", draw(u32))
+    if cmd == msp.MSP_RC_TUNING:  # yamspy reads through the rate limits (API 1.42 and up)
+        for k in ("throttleLimitType", "throttleLimitPercent"):
+            fields.setdefault(k, draw(u8))
+        for k in ("rateLimitRoll", "rateLimitPitch", "rateLimitYaw"):
+            fields.setdefault(k, draw(u16))
+    if cmd == msp.MSP_PID_ADVANCED:  # yamspy reads the tail too: stock SITL's
+        fields["trailing"] = SITL_PID_ADVANCED_TAIL
     if cmd == msp.MSP_BOARD_INFO:
         # yamspy reads through targetName, then all of boardName..mcuTypeId or nothing.
         if "mcuTypeId" not in fields:
@@ -1149,5 +1205,24 @@ def test_yamspy_decodes_our_payloads_to_the_same_values(yamspy_board, case):
         ]
     elif cmd == msp.MSP_RX_MAP:
         assert f["rcmap"] == b.RC_MAP
+    elif cmd == msp.MSP_RC_TUNING:  # yamspy divides the rates by 100
+        t = b.RC_TUNING
+        assert (t["RC_RATE"], t["RC_EXPO"]) == (round(f["rcRateRoll"] / 100, 2),
+                                                round(f["rcExpoRoll"] / 100, 2))  # fmt: skip
+        assert [t["roll_rate"], t["pitch_rate"], t["yaw_rate"]] == [
+            round(f[k] / 100, 2) for k in ("rateRoll", "ratePitch", "rateYaw")
+        ]
+        assert (t["rcYawRate"], t["rcPitchRate"], t["RC_PITCH_EXPO"], t["RC_YAW_EXPO"]) == tuple(
+            round(f[k] / 100, 2) for k in ("rcRateYaw", "rcRatePitch", "rcExpoPitch", "rcExpoYaw")
+        )
+        assert t["dynamic_THR_breakpoint"] == f["tpaBreakpoint"]
+        assert t["throttleLimitPercent"] == f["throttleLimitPercent"]
+    elif cmd == msp.MSP_PID_ADVANCED:
+        a = b.ADVANCED_TUNING
+        assert a["levelAngleLimit"] == f["levelAngleLimit"]
+        assert (a["pidMaxVelocity"], a["pidMaxVelocityYaw"]) == (
+            f["rateAccelLimit"],
+            f["yawRateAccelLimit"],
+        )
     else:
         raise AssertionError(cmd)

@@ -7,6 +7,7 @@ Expected values come from the contract (/work/notes/issue6-fc-contract.md) and B
 documented behaviour (protocols.md §1.6, §3, §9), restated here, never from the FC itself.
 """
 
+import cmath
 import math
 import struct
 
@@ -23,6 +24,7 @@ from protocol.msp import (
     encode_request,
     rcmap_from_string,
 )
+from sim_bridge.devices.mpu6000 import Mpu6000
 from sim_bridge.devices.uart import UartLink
 from sim_bridge.fc.virtual_f411 import F411_BOXES, F411Config, VirtualF411
 from sim_bridge.world.clock import SimClock
@@ -226,7 +228,7 @@ def test_raw_imu_axes_and_units(variant, acc_1g, per_g):
     b = Bench(variant=variant, acc_1g=acc_1g, **QUIET)
     b.rates = (1.0, -0.5, 0.25)  # rad/s FRD
     b.force = (1.0, -1.5, -G)
-    b.run(0.02)  # past the 3 ms / 6 ms delays
+    b.run(0.2)  # past the 3 ms / 6 ms delays and the 25 Hz accelerometer low-pass
     f = b.ask(msp.MSP_RAW_IMU).fields
     # contract: acc_bf = (f_x, −f_y, −f_z)·per_g/9.80665; gyro (p, −q, −r) in raw LSB (FLU)
     acc = [v * per_g / 9.80665 for v in (1.0, 1.5, G)]
@@ -235,6 +237,26 @@ def test_raw_imu_axes_and_units(variant, acc_1g, per_g):
     # gyroRateDps() divides by the sensor's scale in every version: 16.4 per °/s
     assert f["gyro"] == [round(v * 16.4) for v in dps]  # 940, 470, −235
     assert f["mag"] == [0, 0, 0]
+
+
+@pytest.mark.parametrize("hz", [2.0, 25.0, 100.0])
+def test_the_accelerometer_low_pass_is_betaflights_pt2_at_25_hz(hz):
+    """Betaflight's acc_lpf_hz (25) is two PT1 stages of gain k = ω/(ω + 1), ω = 2π·f·1.5538·dT
+    (pt2FilterGain; the factor puts the continuous form's −3 dB point at f). Its frequency
+    response at the 1 kHz sample rate, |k / (1 − (1 − k)·e^(−jωT))|², against the amplitude
+    of a sine through the virtual F411 (2 Hz: 0.99, 25 Hz: 0.66, 100 Hz: 0.11)."""
+    b = Bench(**QUIET)
+    n_settle, n = 500, 1000  # 1 kHz ticks: settle, then measure over 1 s (whole periods)
+    out = []
+    for k in range(n_settle + n):
+        b.force = (2.0 * math.sin(2 * math.pi * hz * k * 1e-3), 0.0, -G)
+        b.tick()
+        if k >= n_settle:
+            out.append(b.fc.acc_filtered[0] / Mpu6000.ACC_LSB_PER_G * 9.80665)
+    omega = 2 * math.pi * 25.0 * 1.553773974 * 1e-3
+    k1 = omega / (omega + 1)
+    expected = abs(k1 / (1 - (1 - k1) * cmath.exp(-2j * math.pi * hz * 1e-3))) ** 2
+    assert (max(out) - min(out)) / 2 / 2.0 == pytest.approx(expected, abs=0.01)
 
 
 def test_a_4_5_frame_from_an_mpu6000_decodes_to_si():
@@ -307,30 +329,51 @@ def test_motor_order_is_betaflight_quadx():
 # -- sticks ---------------------------------------------------------------------------------
 
 
-def test_stick_mapping_to_angle_and_rate_setpoints():
-    b = Bench(**QUIET)
+def _actual(x):
+    """Betaflight's default rate curve (ACTUAL, centre 70 °/s, full stick 670 °/s, no expo)
+    written out: 70·x + 600·x·|x| °/s."""
+    return 70 * x + 600 * x * abs(x)
+
+
+@pytest.mark.parametrize("variant", ["4.4", "4.5", "master"])
+def test_stick_mapping_to_angle_and_rate_setpoints(variant):
+    b = Bench(**QUIET, variant=variant)
     b.arm()
     b.set_rc(roll=1625, pitch=1375, yaw=1600, throttle=1525, arm=True)
     b.run(0.05)
     sp = b.fc.setpoint
     assert sp.angle_mode
-    assert sp.roll == pytest.approx(math.radians(15))  # +0.25 · 60°, right wing down
-    assert sp.pitch == pytest.approx(math.radians(15))  # stick down: nose up, FRD θ > 0
-    assert sp.yaw == pytest.approx(math.radians(40))  # +0.2 · 200 °/s, clockwise
+    # 4.4: angle_limit · deflection; 4.5 and later: angle_limit · curve(x) / curve(1)
+    share = 0.25 if variant == "4.4" else _actual(0.25) / 670  # 15° or 4.93°
+    assert sp.roll == pytest.approx(math.radians(60 * share))  # right wing down
+    assert sp.pitch == pytest.approx(math.radians(60 * share))  # stick down: nose up, θ > 0
+    assert sp.yaw == pytest.approx(math.radians(_actual(0.2)))  # 38 °/s clockwise, any version
     assert sp.throttle == pytest.approx(collective(1525))
     b.set_rc(roll=2100, pitch=2000, yaw=1000, throttle=1525, arm=True)  # beyond full stick
     b.run(0.05)
     sp = b.fc.setpoint
     assert (sp.roll, sp.pitch, sp.yaw) == pytest.approx(
-        (math.radians(60), math.radians(-60), math.radians(-200))
+        (math.radians(60), math.radians(-60), math.radians(-670))
     )
     b.set_rc(roll=1750, pitch=1500, yaw=1500, throttle=1525, arm=True, angle=False)
     b.run(0.05)
     sp = b.fc.setpoint
-    assert not sp.angle_mode and sp.roll == pytest.approx(math.radians(100))  # acro rate
+    assert not sp.angle_mode and sp.roll == pytest.approx(math.radians(185))  # acro: the curve
     b.set_rc(throttle=1000, arm=True)
     b.run(0.05)
     assert b.fc.motors == pytest.approx((IDLE,) * 4, abs=1e-4)  # armed, throttle low: idle
+
+
+def test_the_rate_profile_and_angle_limit_are_reported_as_betaflight_sends_them():
+    b = Bench(variant="master")
+    # master SITL's MSP_RC_TUNING with its defaults, as the stock binary sent it here
+    sitl = bytes.fromhex("07004343430032000000000707000064ce07ce07ce070332")
+    assert b.ask(msp.MSP_RC_TUNING).payload == sitl
+    assert b.ask(msp.MSP_PID_ADVANCED).fields["levelAngleLimit"] == 60
+    assert len(b.ask(msp.MSP_PID_ADVANCED).payload) == 61
+    b = Bench(variant="4.5", angle_limit_deg=45)
+    assert len(b.ask(msp.MSP_RC_TUNING).payload) == 23  # thrHover8 came with API 1.47
+    assert b.ask(msp.MSP_PID_ADVANCED).fields["levelAngleLimit"] == 45
 
 
 # -- arming ---------------------------------------------------------------------------------
@@ -462,7 +505,8 @@ def test_rc_back_in_stage_1_recovers_and_back_in_stage_2_ends_the_landing():
     assert b.fc.stage == 1 and b.fc.armed
     b.set_rc(roll=1625, throttle=1400, arm=True)
     b.run(0.03)
-    assert b.fc.stage == 0 and b.fc.setpoint.roll == pytest.approx(math.radians(15))
+    assert b.fc.stage == 0
+    assert b.fc.setpoint.roll == pytest.approx(math.radians(60 * _actual(0.25) / 670))
     assert "RX_FAILSAFE" in flags(b)  # cleared only after the recovery delay
     b.run(0.6)
     assert flags(b) == set() and not b.fc.failsafe_active and b.fc.armed
@@ -563,7 +607,7 @@ def test_a_client_above_the_serial_rate_drifts_then_overruns():
 
 def test_flies_the_plant_in_angle_mode():
     plant = Plant(PlantParams())
-    b = Bench(plant=plant, boot_grace_s=0.5, seed=2)
+    b = Bench(plant=plant, boot_grace_s=0.5, seed=2, variant="4.4")  # 4.4: a linear angle
     assert PlantParams().hover_pwm == pytest.approx(0.295, abs=1e-3)
     b.arm()
     b.set_rc(throttle=1330, arm=True)  # collective 0.334, above hover
@@ -666,7 +710,7 @@ def test_config_errors_name_the_value():
 # (pre-optimisation) implementation of VirtualF411.step. The plant, firmware_ref's PIDs,
 # estimator and mixer, and protocol.msp feed into it too: when one of them changes on
 # purpose, check the flight still passes the other tests here, then record the new value.
-CLOSED_LOOP_DIGEST = "dcd8305fc3361a8bf918287907d24bd7"  # 4.5 sends the raw accADC (2048/g)
+CLOSED_LOOP_DIGEST = "baa80bad853bb5207c8a97b1ac70e6b9"  # 4.5: acc LPF, angle via the curve
 
 
 def closed_loop_digest():

@@ -242,3 +242,29 @@ def test_the_firmware_learns_each_builds_accelerometer_scale_and_flies(build):
     m = r.metrics
     assert r.failure is None and m["reached_setpoint"] and not m["crashed"]
     assert m["altitude_error_rms_m"] < 0.15
+
+
+def test_ctrl_c_prints_the_metrics_flown_so_far_and_exits_130(monkeypatch, capsys):
+    from sim_bridge.runs import sil as runner
+
+    real = runner.make_flight_controller
+
+    def interrupted_at_5_s(*args, **kwargs):
+        fc = real(*args, **kwargs)
+        pwm = fc.pwm
+
+        def pressed(now_us, *rest):
+            if now_us >= 5_000_000:
+                raise KeyboardInterrupt  # the operator's Ctrl-C, at t = 5 s
+            return pwm(now_us, *rest)
+
+        fc.pwm = pressed
+        return fc
+
+    monkeypatch.setattr(runner, "make_flight_controller", interrupted_at_5_s)
+    code = cli.main(["sil", "hover", "--no-plot", "--json"])
+    out, err = capsys.readouterr()
+    record = json.loads(out)
+    assert code == 130 and record["interrupted"] is True
+    assert record["metrics"]["sim_time_s"] == 5.0 and record["metrics"]["armed_s"] > 3.0
+    assert err.strip() == "corequad-sim: interrupted at 5.0 s"

@@ -1,0 +1,179 @@
+"""The sticks the ESP32 sends an FC: the stick position that makes the FC fly the angle, yaw
+rate and collective the firmware wants. Shared by the MSP and MAVLink links.
+
+An FC in angle mode reads roll and pitch sticks as angles and the yaw stick as a rate, each
+through a curve of the FC's configuration (``protocol.betaflight_rates``). :class:`Sticks`
+inverts those curves; until the FC has said what they are (and for an FC that does not
+say, such as one over MAVLink) they are linear with full stick at ``fc.angle_limit`` and
+``fc.yaw_rate_max``.
+
+- roll: x = C_roll⁻¹(φ_sp / angle_limit), µs = 1500 + 500·x; pitch: x = C_pitch⁻¹(θ_sp /
+  angle_limit), µs = 1500 − 500·x (stick up is nose down; θ > 0 is nose up in FRD);
+- yaw: angle mode's yaw stick is a rate, so the yaw angle loop runs here:
+  r = ``fc.yaw_p``·wrap(ψ_sp − ψ), x = C_yaw⁻¹(r / yaw_max), µs = 1500 + 500·x;
+- throttle: the FC maps the stick above ``fc.mincheck_us`` linearly onto idle..1 of each
+  motor, so the collective PWM ratio u becomes mincheck + (2000 − mincheck)·(u − idle)/(1 −
+  idle); 1000 while disarmed or with the collective at zero.
+
+C is a curve's output over its full-stick output (angle mode up to Betaflight 4.4: the
+identity; from 4.5: setpoint(x)/setpoint(1)). :class:`StickCurve` tabulates it at
+``POINTS`` + 1 deflections once, when the FC's rates arrive (floating point, once; the ESP32
+has an FPU), and inverts it every link tick in Q16: a binary search of the table and a
+straight line between its two points (for the default ACTUAL curve the deflection comes
+out within 2·10⁻⁴ of the exact inverse, a tenth of a microsecond of stick: the Q16
+resolution of the output where the curve is flattest).
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left
+
+from firmware_ref import fixed as fx
+from firmware_ref.params import Params
+from protocol.betaflight_rates import AxisRates
+
+__all__ = ["POINTS", "StickCurve", "Sticks"]
+
+POINTS = 128  # table intervals over 0..full stick
+STICK_MID = 1500
+STICK_HALF = 500
+STICK_MIN = 1000
+STICK_MAX = 2000
+
+
+class StickCurve:
+    """An odd, non-decreasing map from deflection to output (both Q16, full stick = ONE
+    deflection) and its inverse. ``table[i]`` is the output at deflection i/POINTS; a table
+    that falls somewhere (a curve no pilot would fly) is flattened to its running maximum,
+    so the inverse takes the smallest deflection that reaches an output. ``top`` is where
+    the FC clamps the output (``rate_limit``): the table holds the curve unclamped, so the
+    inverse of an output at or above ``top`` is the deflection where the curve meets it,
+    not a straight line across the corner."""
+
+    __slots__ = ("table", "top")
+
+    def __init__(self, table: list[int], top: int | None = None) -> None:
+        if len(table) != POINTS + 1 or table[0] != 0:
+            raise ValueError(f"a stick curve has {POINTS + 1} points from 0")
+        high = 0
+        flat = []
+        for v in table:
+            high = max(high, v)
+            flat.append(high)
+        if high <= 0:
+            raise ValueError("a stick curve that never rises cannot be inverted")
+        self.table = flat
+        self.top = high if top is None else min(top, high)
+
+    @classmethod
+    def linear(cls) -> StickCurve:
+        return cls([fx.ONE * i // POINTS for i in range(POINTS + 1)])
+
+    @classmethod
+    def angle(cls, rates: AxisRates, from_setpoint: bool) -> StickCurve:
+        """Angle mode's roll or pitch: the angle over ``angle_limit``."""
+        if not from_setpoint:
+            return cls.linear()
+        return cls.rate(rates)
+
+    @classmethod
+    def rate(cls, rates: AxisRates) -> StickCurve:
+        """A rate stick (yaw), and angle mode from 4.5: the setpoint over the full-stick
+        rate ``rates.max_rate``."""
+        full = rates.max_rate
+        if not full > 0:
+            raise ValueError(f"rates {rates} give no rate at full stick")
+        table = [fx.from_float(rates.curve(i / POINTS) / full) for i in range(POINTS + 1)]
+        return cls(table, top=fx.from_float(min(1.0, rates.rate_limit / full)))
+
+    def invert(self, out: int) -> int:
+        """The deflection (Q16, −ONE..ONE) whose output is ``out`` (Q16); beyond ``top``,
+        the deflection that reaches ``top``."""
+        t = self.table
+        a = -out if out < 0 else out
+        if a > self.top:
+            a = self.top
+        i = bisect_left(t, a)  # a ≤ top ≤ t[POINTS]: i ≤ POINTS
+        if i == 0:
+            return 0
+        lo = t[i - 1]
+        x = ((i - 1) * fx.ONE + fx.muldiv(a - lo, fx.ONE, t[i] - lo)) // POINTS
+        return -x if out < 0 else x
+
+
+class Sticks:
+    """The stick encoding of the module docstring: :meth:`encode` gives (roll, pitch, yaw,
+    throttle) in µs; :meth:`set_fc` takes what the FC reported of its rates and angle limit."""
+
+    __slots__ = ("_idle", "_limit", "_mincheck", "_pitch", "_roll", "_yaw", "_yaw_max", "_yaw_p")
+
+    def __init__(self, params: Params) -> None:
+        self._limit = fx.from_float(params["fc.angle_limit"])
+        self._yaw_max = fx.from_float(params["fc.yaw_rate_max"])
+        self._yaw_p = fx.from_float(params["fc.yaw_p"])
+        self._idle = fx.from_float(params["fc.motor_idle"])
+        self._mincheck = params["fc.mincheck_us"]
+        self._roll = self._pitch = self._yaw = StickCurve.linear()
+
+    @property
+    def angle_limit(self) -> int:
+        """Full stick's angle, Q16 rad."""
+        return self._limit
+
+    @property
+    def yaw_rate_max(self) -> int:
+        """Full yaw stick's rate, Q16 rad/s."""
+        return self._yaw_max
+
+    def set_fc(
+        self,
+        rates: tuple[AxisRates, AxisRates, AxisRates] | None = None,
+        angle_from_setpoint: bool = False,
+        angle_limit_deg: int | None = None,
+    ) -> None:
+        """The FC's roll, pitch and yaw rates (MSP_RC_TUNING) and whether its angle mode
+        follows the rate curve (Betaflight 4.5 and later); its ``angle_limit`` in degrees
+        (MSP_PID_ADVANCED). What is not given stays as it was."""
+        if rates is not None:
+            roll, pitch, yaw = rates
+            self._roll = StickCurve.angle(roll, angle_from_setpoint)
+            self._pitch = StickCurve.angle(pitch, angle_from_setpoint)
+            self._yaw = StickCurve.rate(yaw)
+            self._yaw_max = fx.from_float(math.radians(yaw.max_rate))
+        if angle_limit_deg is not None:
+            if not 0 < angle_limit_deg <= 90:
+                raise ValueError(f"FC angle_limit {angle_limit_deg}° is not in 1..90")
+            self._limit = fx.muldiv(angle_limit_deg, fx.PI, 180)
+
+    def encode(self, cmd, flying: bool, yaw: int) -> tuple[int, int, int, int]:
+        """The sticks for ``cmd`` (an ``FcCommand``) with the heading ``yaw`` (Q16 rad);
+        centred with the throttle low unless ``flying``."""
+        if not flying:
+            return STICK_MID, STICK_MID, STICK_MID, STICK_MIN
+        roll = _stick(STICK_MID + _half(self._roll.invert(_share(cmd.roll, self._limit))))
+        pitch = _stick(STICK_MID - _half(self._pitch.invert(_share(cmd.pitch, self._limit))))
+        rate = fx.mul(self._yaw_p, fx.wrap_pi(cmd.yaw - yaw))
+        yaw_us = _stick(STICK_MID + _half(self._yaw.invert(_share(rate, self._yaw_max))))
+        thr = cmd.throttle - self._idle
+        if thr > 0:
+            span = STICK_MAX - self._mincheck
+            throttle = _stick(self._mincheck + fx.muldiv(thr, span, fx.ONE - self._idle))
+        else:
+            throttle = self._mincheck
+        return roll, pitch, yaw_us, throttle
+
+
+def _share(value: int, full: int) -> int:
+    """value / full in Q16, held to ±ONE (full stick)."""
+    s = fx.muldiv(value, fx.ONE, full)
+    return fx.ONE if s > fx.ONE else -fx.ONE if s < -fx.ONE else s
+
+
+def _half(x: int) -> int:
+    """A Q16 deflection as µs from the centre, truncated toward the centre."""
+    return fx.muldiv(x, STICK_HALF, fx.ONE)
+
+
+def _stick(us: int) -> int:
+    return STICK_MIN if us < STICK_MIN else STICK_MAX if us > STICK_MAX else us
