@@ -2,14 +2,17 @@
 
 Subcommands:
   keygen   write a new fleet key file
+  serve    own the relay's port and hold the link; every other tool is its client
   send     send one command to a drone or to all, and report each drone's answer
-  status   listen for a moment and print the fleet table
+  status   print the fleet table
 
   console  the interactive console (Textual)
   gateway  present every drone to MAVLink ground stations (QGroundControl, MAVProxy)
 Errors are one line on stderr: exit 2 for a bad command line, 1 for a failed job (``send``:
-also when any drone refused or did not answer). ``send`` and ``status`` append to the fleet
-log (``--log``, default ``corequad-fleet.jsonl`` in the working directory).
+also when any drone refused or did not answer; ``status``: when no relay or no drone
+answers). ``send`` and ``status`` go through a running ``serve`` (``--service``); without
+one they open the port themselves, append to the fleet log (``--log``, default
+``corequad-fleet.jsonl``) and hold the link only while they run.
 """
 
 from __future__ import annotations
@@ -23,18 +26,33 @@ from collections.abc import Sequence
 from typing import Any
 
 from firmware_ref.params import PARAMS
+from groundstation import commands
+from groundstation.client import (
+    ServiceConnection,
+    ServiceError,
+    ServiceUnavailable,
+    describe_result,
+)
+from groundstation.diagnosis import problems
 from groundstation.fleet import ACKED, BROADCAST_TO_ALL, DEFAULT_TIMEOUT_S, CommandHandle
+from groundstation.service import FleetService, format_address, state_snapshot
+from groundstation.service import ServiceError as ServeError
 from groundstation.session import (
     PROG,
     Session,
     SessionError,
     SessionOptions,
+    add_service_options,
     add_session_options,
+    default_service_address,
+    load_key,
+    on_sigterm,
     package_version,
+    service_address,
 )
 from protocol import fleet
 
-DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default  # the drone's own default (§4.2.6)
+DEFAULT_TAKEOFF_ALT_M = commands.DEFAULT_TAKEOFF_ALT_M
 DEFAULT_LISTEN_S = 1.2  # "--drone all": hear every drone (10 Hz telemetry, 1 Hz heartbeat)
 DEFAULT_STATUS_WAIT_S = 1.5
 # Defaults of the options that both "send" and its command accept (see _link_options); the
@@ -45,7 +63,13 @@ _DEFAULTS: dict[str, Any] = {
     "listen": DEFAULT_LISTEN_S,
     "json": False,
     "wait": DEFAULT_STATUS_WAIT_S,
+    "hold": 0.0,
+    "service": None,
+    "no_service": False,
 }
+LINK_TIMEOUT_S = PARAMS["cmd.link_timeout_ms"].default / 1000  # the drones' failsafe (hold)
+LINK_LOSS_LAND_S = PARAMS["cmd.link_loss_land_ms"].default / 1000  # then they land
+_NEEDS_LINK = frozenset({"takeoff", "goto"})  # commands after which a drone flies on
 
 
 class _Parser(argparse.ArgumentParser):
@@ -112,6 +136,7 @@ def _link_options(*, with_send: bool, with_status: bool) -> argparse.ArgumentPar
     common = argparse.ArgumentParser(add_help=False)
     S = argparse.SUPPRESS
     add_session_options(common, suppress=True)
+    add_service_options(common, suppress=True)
     common.add_argument("--json", action="store_true", default=S, help="print JSON")
     if with_send:
         common.add_argument(
@@ -136,6 +161,14 @@ def _link_options(*, with_send: bool, with_status: bool) -> argparse.ArgumentPar
             default=S,
             help=f"with --drone all: seconds to hear the fleet first (default "
             f"{DEFAULT_LISTEN_S:g}; ABORT and LAND are broadcast at once)",
+        )
+        common.add_argument(
+            "--hold",
+            metavar="S",
+            type=_seconds_or_zero,
+            default=S,
+            help="without a service: keep the link S seconds after the answers (the drones "
+            f"fail safe {LINK_TIMEOUT_S:g} s after this process stops sending)",
         )
     if with_status:
         common.add_argument(
@@ -166,6 +199,34 @@ def build_parser() -> argparse.ArgumentParser:
     keygen.add_argument("--out", required=True, metavar="FILE", help="key file to write")
     keygen.add_argument("--force", action="store_true", help="replace an existing FILE")
     keygen.set_defaults(func=cmd_keygen)
+
+    serve = sub.add_parser(
+        "serve",
+        help="own the relay's port, hold the link, serve the other tools",
+        description=(
+            "Open the relay's port, keep the link to the drones alive (heartbeats, retries) "
+            "and serve console, gateway, send, status and scripts as clients on a loopback "
+            "TCP port (docs/ground-service.md). Runs until Ctrl-C or SIGTERM; then the "
+            f"drones fail safe: hold {LINK_TIMEOUT_S:g} s after the last packet, land "
+            f"{LINK_LOSS_LAND_S:g} s later."
+        ),
+    )
+    add_session_options(serve)
+    serve.add_argument(
+        "--listen",
+        metavar="HOST:PORT",
+        type=service_address,
+        default=None,
+        help="where clients reach the service (default $CQ_GS_SERVICE, else 127.0.0.1:5781)",
+    )
+    serve.add_argument(
+        "--telemetry-log",
+        metavar="S",
+        type=_seconds_or_zero,
+        default=1.0,
+        help="log at most one TELEMETRY per drone per S seconds (default 1; 0: all)",
+    )
+    serve.set_defaults(func=cmd_serve)
 
     send_common = _link_options(with_send=True, with_status=False)
     send = sub.add_parser(
@@ -290,39 +351,130 @@ def _session(args: argparse.Namespace, name: str) -> Session:
 
 def _build_command(args: argparse.Namespace) -> fleet.Command:
     try:
-        if args.action == "takeoff":
-            if not args.alt > 0:
-                raise ValueError(f"--alt: must be above 0 m, got {args.alt:g}")
-            return fleet.Command.takeoff(round(args.alt * 1000))
-        if args.action == "goto":
-            yaw = fleet.YAW_KEEP if args.yaw is None else round(args.yaw * 100)
-            if args.yaw is not None and not -18000 <= yaw <= 18000:
-                raise ValueError(f"--yaw: must be -180..180 degrees, got {args.yaw:g}")
-            speed = 0 if args.speed is None else round(args.speed * 1000)
-            if args.speed is not None and not 0 < speed <= 0xFFFF:
-                raise ValueError(
-                    f"--speed: must be above 0 and at most 65.5 m/s, got {args.speed:g}"
-                )
-            return fleet.Command.goto(
-                round(args.north * 1000),
-                round(args.east * 1000),
-                round(args.down * 1000),
-                yaw_cdeg=yaw,
-                speed_mm_s=speed,
-            )
-        return {
-            "land": fleet.Command.land,
-            "abort": fleet.Command.abort,
-            "arm": fleet.Command.arm,
-            "disarm": fleet.Command.disarm,
-            "ping": fleet.Command.ping,
-        }[args.action]()
+        return commands.build(args.action, **_command_args(args))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
 
+def _command_args(args: argparse.Namespace) -> dict[str, Any]:
+    if args.action == "takeoff":
+        return {"alt_m": args.alt}
+    if args.action == "goto":
+        return {
+            "north_m": args.north,
+            "east_m": args.east,
+            "down_m": args.down,
+            "yaw_deg": args.yaw,
+            "speed_m_s": args.speed,
+        }
+    return {}
+
+
+# -- serve ------------------------------------------------------------------------------
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    address = args.listen or default_service_address()
+    session = Session(
+        SessionOptions.from_args(args), "serve", telemetry_log_interval=args.telemetry_log
+    )
+    service = FleetService(
+        session.gs,
+        address,
+        info={"service": f"{PROG} serve", "version": package_version()},
+        log=session.log.write,
+    )
+    code = 1
+    stop = False
+
+    def terminate(signum: int, frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    try:
+        service.open()
+        previous = on_sigterm(terminate)
+        session.log.write("service_start", address=format_address(service.address))
+        print(
+            f"{PROG} serve: fleet 0x{session.key.fleet_id:08x} on {session.port}, clients at "
+            f"{format_address(service.address)}. Ctrl-C stops it; the drones then hold "
+            f"{LINK_TIMEOUT_S:g} s after the last packet and land {LINK_LOSS_LAND_S:g} s later.",
+            file=sys.stderr,
+            flush=True,
+        )
+        try:
+            service.run(lambda: stop)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            on_sigterm(previous)
+        code = 0
+        return code
+    except ServeError as exc:
+        raise JobError(str(exc)) from None
+    finally:
+        service.close("service stopped")
+        session.log.write("service_stop", clients_served=service.served)
+        session.close(code)
+        if code == 0:
+            print(
+                f"{PROG} serve: stopped. Drones in the air fail safe: hold "
+                f"{LINK_TIMEOUT_S:g} s after the last packet, then land.",
+                file=sys.stderr,
+            )
+
+
+# -- send and status ----------------------------------------------------------------------
+
+
+def _connect_service(args: argparse.Namespace) -> ServiceConnection | None:
+    """The running service, or None (none there, or --no-service). A service that holds
+    another port or fleet than the options name is an error, not a fallback."""
+    if _opt(args, "no_service"):
+        return None
+    address = _opt(args, "service") or default_service_address()
+    try:
+        conn = ServiceConnection(address)
+    except ServiceUnavailable:
+        if _opt(args, "service") is not None:
+            raise JobError(
+                f"no corequad-gs service at {format_address(address)}; start one with "
+                f"'{PROG} serve' or drop --service"
+            ) from None
+        return None
+    hello = conn.hello
+    where = f"the service at {format_address(address)}"
+    if hasattr(args, "port") and args.port != hello.get("port"):
+        conn.close()
+        raise JobError(
+            f"{where} holds {hello.get('port')}, not {args.port}; use it without --port, "
+            "or pass --no-service"
+        )
+    if getattr(args, "key", None) or getattr(args, "insecure", False):
+        key = load_key(SessionOptions.from_args(args))
+        if f"0x{key.fleet_id:08x}" != hello.get("fleet_id"):
+            conn.close()
+            raise JobError(
+                f"{where} flies fleet {hello.get('fleet_id')}, the key given is fleet "
+                f"0x{key.fleet_id:08x}"
+            )
+    return conn
+
+
 def cmd_send(args: argparse.Namespace) -> int:
     cmd = _build_command(args)
+    conn = _connect_service(args)
+    if conn is not None:
+        with conn:
+            return _send_via_service(conn, args)
+    hold = _opt(args, "hold")
+    if args.action in _NEEDS_LINK and hold <= 0:
+        print(
+            f"{PROG}: warning: no corequad-gs serve running: this process holds the link only "
+            f"while it runs; the drones fail safe (hold, then land) {LINK_TIMEOUT_S:g} s "
+            f"after it exits. Start '{PROG} serve' first, or pass --hold S.",
+            file=sys.stderr,
+        )
     drones = _opt(args, "drone")
     timeout, listen = _opt(args, "timeout"), _opt(args, "listen")
     session = _session(args, "send")
@@ -333,7 +485,7 @@ def cmd_send(args: argparse.Namespace) -> int:
         if to_all and not broadcast:
             gs.run_for(listen)  # "all" = every drone heard meanwhile
             if not session.fleet.drones:
-                raise JobError(f"no drones heard on {session.port} in {listen:g} s")
+                raise JobError(_nobody_heard(session.fleet, gs.link, listen))
         started = gs.clock()
         handle = gs.command(cmd, drones, timeout=timeout)
 
@@ -343,10 +495,60 @@ def cmd_send(args: argparse.Namespace) -> int:
             return handle.done
 
         gs.run_until(finished, timeout + listen + 1.0)
+        if not handle.results:
+            raise JobError(_nobody_heard(session.fleet, gs.link, listen))
         code = _report(handle, _opt(args, "json"))
+        if hold > 0:
+            print(f"{PROG}: holding the link {hold:g} s", file=sys.stderr)
+            gs.run_for(hold)
         return code
     finally:
         session.close(code)
+
+
+def _nobody_heard(fleet_: Any, link: Any, seconds: float) -> str:
+    why = problems(fleet_, link)
+    text = f"no drones heard on {link.port} in {seconds:g} s"
+    return text + ("; " + "; ".join(why) if why else "")
+
+
+def _send_via_service(conn: ServiceConnection, args: argparse.Namespace) -> int:
+    drones = _opt(args, "drone")
+    try:
+        result = conn.command(
+            args.action,
+            drones,
+            timeout=_opt(args, "timeout"),
+            **_command_args(args),
+        )
+    except ServiceError as exc:
+        raise JobError(f"the service: {exc}") from None
+    except TimeoutError as exc:
+        raise JobError(f"the service did not answer: {exc}") from None
+    if _opt(args, "json"):
+        print(json.dumps(result.command))
+    else:
+        for r in result.results:
+            print(f"drone {r['drone']}: {describe_result(r)}")
+    if result.error:
+        raise JobError(f"{args.action}: {result.error}")
+    if not result.results:
+        raise JobError(f"{args.action}: no drone answered")
+    if result.ok:
+        return 0
+    refused = [r["drone"] for r in result.results if r["status"] == ACKED and not r["ok"]]
+    silent = [r["drone"] for r in result.results if r["status"] != ACKED]
+    print(f"{PROG}: error: {args.action}: {_failure(refused, silent)}", file=sys.stderr)
+    return 1
+
+
+def _failure(refused: list[int], silent: list[int]) -> str:
+    parts = []
+    if refused:
+        parts.append(f"refused by {_ids(refused)}")
+    if silent:
+        parts.append(f"no answer from {_ids(silent)}")
+    return ", ".join(parts)
 
 
 def _report(handle: CommandHandle, as_json: bool) -> int:
@@ -362,12 +564,7 @@ def _report(handle: CommandHandle, as_json: bool) -> int:
         return 0
     refused = handle.refused()
     silent = [d for d, r in results.items() if r.status != ACKED]
-    parts = []
-    if refused:
-        parts.append(f"refused by {_ids(refused)}")
-    if silent:
-        parts.append(f"no answer from {_ids(silent)}")
-    print(f"{PROG}: error: {handle.name}: {', '.join(parts)}", file=sys.stderr)
+    print(f"{PROG}: error: {handle.name}: {_failure(refused, silent)}", file=sys.stderr)
     return 1
 
 
@@ -376,30 +573,54 @@ def _ids(ids: list[int]) -> str:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    conn = _connect_service(args)
+    if conn is not None:
+        with conn:
+            try:
+                state = conn.status()
+            except (ServiceError, TimeoutError) as exc:
+                raise JobError(f"the service: {exc}") from None
+        source = f"via the service at {format_address(conn.address)}"
+        return _print_status(state, _opt(args, "json"), source)
     session = _session(args, "status")
     code = 1
     try:
         session.gs.run_for(_opt(args, "wait"))
-        table = session.fleet.table()
-        session.log.write("fleet_table", drones=table)
-        if _opt(args, "json"):
-            print(json.dumps(table))
-        else:
-            print(format_table(table))
-            relay = session.fleet.relay
-            if relay is not None:
-                mac = ":".join(f"{b:02x}" for b in relay.mac)
-                print(
-                    f"relay {mac}, channel {relay.channel}, firmware "
-                    f"{relay.fw_major}.{relay.fw_minor}.{relay.fw_patch}"
-                )
-            rejects = {r: n for r, n in session.fleet.rejects.items() if n}
-            if rejects:
-                print("rejected: " + ", ".join(f"{r} {n}" for r, n in rejects.items()))
-        code = 0
+        state = state_snapshot(session.gs)
+        session.log.write("fleet_table", drones=state["drones"])
+        code = _print_status(state, _opt(args, "json"), f"in {_opt(args, 'wait'):g} s")
         return code
     finally:
         session.close(code)
+
+
+def _print_status(state: dict[str, Any], as_json: bool, source: str) -> int:
+    """Print the table (or ``--json``: the list of drones); 1 when no relay or no drone
+    answered, with the problems found."""
+    table = state["drones"]
+    if as_json:
+        print(json.dumps(table))
+    else:
+        print(format_table(table))
+        relay = state.get("relay")
+        if relay is not None:
+            print(f"relay {relay['mac']}, channel {relay['channel']}, firmware {relay['firmware']}")
+        rejects = state.get("rejects") or {}
+        if rejects:
+            print("rejected: " + ", ".join(f"{r} {n}" for r, n in rejects.items()))
+        dropped = {r: n for r, n in state["link"]["parser"]["dropped_bytes"].items() if n}
+        if dropped:
+            print("serial bytes dropped: " + ", ".join(f"{r} {n}" for r, n in dropped.items()))
+    for problem in state.get("problems") or []:
+        print(f"{PROG}: warning: {problem}", file=sys.stderr)
+    port = state["link"]["port"]
+    if state.get("relay") is None and not table:
+        print(f"{PROG}: error: the relay on {port} did not answer {source}", file=sys.stderr)
+        return 1
+    if not table:
+        print(f"{PROG}: error: no drones heard on {port} {source}", file=sys.stderr)
+        return 1
+    return 0
 
 
 _COLUMNS = (  # title, key, format; MODE, FIX and HEALTH are left-aligned
@@ -428,6 +649,10 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         pos = row.get("position_ned_m") or [None, None, None]
         fix = row.get("gnss_fix")
         health = ",".join(row.get("health") or []) or "ok"
+        if row.get("mode") == "FAILSAFE" and health == "ok":
+            # the cause (a lost link, GNSS) has cleared; a drone leaves its failsafe only
+            # when commanded (LAND, GOTO, ...)
+            health = "FAILSAFE, cause cleared: command it"
         values = {
             **row,
             "n": pos[0],

@@ -52,7 +52,17 @@ from groundstation.link import (
     GroundStation,
     LinkEvent,
 )
-from groundstation.session import PROG, Session, SessionError, SessionOptions, add_session_options
+from groundstation.service import FleetService, ServiceError
+from groundstation.session import (
+    PROG,
+    Session,
+    SessionError,
+    SessionOptions,
+    add_service_options,
+    add_session_options,
+    refuse_if_served,
+    start_service,
+)
 from protocol import fleet as fp
 
 __all__ = [
@@ -457,6 +467,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
         stale_after: float | None = None,
         step_interval: float = STEP_INTERVAL_S,
         refresh_interval: float = REFRESH_INTERVAL_S,
+        service: FleetService | None = None,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -467,12 +478,15 @@ class ConsoleApp(App[int], inherit_bindings=False):
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name}: must be a positive number of seconds, got {value!r}")
         self.gs = gs
+        self.service = service  # serves send/status/scripts while the console runs
         self.command_timeout = float(command_timeout)
         self.stale_after = gs.fleet.silent_after if stale_after is None else float(stale_after)
         self.step_interval = step_interval
         self.refresh_interval = refresh_interval
         self.messages: list[tuple[str, str]] = []
         self._tracked: list[CommandHandle] = []  # for one summary line each when done
+        # take-offs waiting for their drones to arm: (ARM handle, TAKEOFF, already armed)
+        self._after_arm: list[tuple[CommandHandle, fp.Command, list[int]]] = []
         self._table_rows: set[int] = set()
         self._console_timers: list[Timer] = []
         self._loop_error_at = -math.inf
@@ -525,6 +539,8 @@ class ConsoleApp(App[int], inherit_bindings=False):
     def _step(self) -> None:
         try:
             self.gs.step()
+            if self.service is not None:
+                self.service.pump()
         except Exception as exc:  # a bug must not take the console down while drones fly
             now = time.monotonic()
             if now - self._loop_error_at >= 1.0:
@@ -532,6 +548,20 @@ class ConsoleApp(App[int], inherit_bindings=False):
                 self.say(f"ground station loop: {exc!r}", "error")
                 self._write_log("console_error", message=f"loop: {exc!r}")
         self._summarise()
+        self._take_off_armed()
+
+    def _take_off_armed(self) -> None:
+        waiting = []
+        for arm, cmd, ready in self._after_arm:
+            if not arm.done:
+                waiting.append((arm, cmd, ready))
+                continue
+            go = sorted(set(ready) | {d for d, r in arm.results.items() if r.ok})
+            if go:
+                self._tracked.append(self.gs.command(cmd, go, timeout=self.command_timeout))
+            else:
+                self.say(f"{cmd.command_name} not sent: no drone armed", "warning")
+        self._after_arm = waiting
 
     def _on_event(self, event: FleetEvent | LinkEvent) -> None:
         if isinstance(event, LinkEvent):
@@ -647,6 +677,18 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self._cancel_pending()
         elif not fleet.drones:
             self.say(f"{cmd.command_name} to all: no drones heard yet", "warning")
+        if cmd.command == fp.TAKEOFF:
+            # as QGroundControl's take-off: a disarmed drone is armed first (the fleet
+            # protocol itself refuses TAKEOFF with NOT_ARMED)
+            targets = fleet.known() if isinstance(drones, str) else list(drones)
+            disarmed = [d for d in targets if d in fleet.drones and fleet.drones[d].mode == 0]
+            if disarmed:
+                self.say(f"arming {_ids(disarmed)} first", "hint")
+                arm = self.gs.command(fp.Command.arm(), disarmed, timeout=self.command_timeout)
+                self._tracked.append(arm)
+                ready = [d for d in targets if d not in disarmed]
+                self._after_arm.append((arm, cmd, ready))
+                return arm
         handle = self.gs.command(cmd, drones, timeout=self.command_timeout)
         self._tracked.append(handle)
         return handle
@@ -830,8 +872,9 @@ def _seconds_or_zero(text: str) -> float:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the console's options to ``parser`` (a ``corequad-gs console`` subparser):
     ``--port``, ``--baud``, ``--key FILE | --insecure``, ``--state``, ``--log``,
-    ``--timeout``, ``--stale``, ``--telemetry-log``."""
+    ``--timeout``, ``--stale``, ``--telemetry-log``, ``--service``, ``--no-service``."""
     add_session_options(parser)
+    add_service_options(parser)
     parser.add_argument(
         "--timeout",
         metavar="S",
@@ -862,20 +905,31 @@ class ConsoleSession:
     log, link and fleet) with the console's timing (see :func:`open_session`).
     ``close(code)`` writes ``session_end`` and closes the link and the log (idempotent)."""
 
-    def __init__(self, session: Session, *, command_timeout: float, stale_after: float) -> None:
+    def __init__(
+        self,
+        session: Session,
+        *,
+        command_timeout: float,
+        stale_after: float,
+        service: FleetService | None = None,
+    ) -> None:
         self.session = session
         self.gs = session.gs
         self.log = session.log
         self.command_timeout = command_timeout
         self.stale_after = stale_after
+        self.service = service
 
     def app(self, **kwargs: Any) -> ConsoleApp:
         """A :class:`ConsoleApp` over this session's ground station."""
         kwargs.setdefault("command_timeout", self.command_timeout)
         kwargs.setdefault("stale_after", self.stale_after)
+        kwargs.setdefault("service", self.service)
         return ConsoleApp(self.gs, **kwargs)
 
     def close(self, code: int = 0) -> None:
+        if self.service is not None:
+            self.service.close("the console quit")
         self.session.close(code)
 
     def __enter__(self) -> ConsoleSession:
@@ -890,6 +944,7 @@ def open_session(args: argparse.Namespace) -> ConsoleSession:
     open the fleet log (``session_start``) and the link. :class:`ConsoleError` if any of
     that fails."""
     try:
+        refuse_if_served(args, "console")
         session = Session(
             SessionOptions.from_args(args),
             "console",
@@ -899,7 +954,14 @@ def open_session(args: argparse.Namespace) -> ConsoleSession:
         )
     except SessionError as exc:
         raise ConsoleError(str(exc), exc.exit_code) from None
-    return ConsoleSession(session, command_timeout=args.timeout, stale_after=args.stale)
+    try:
+        service = start_service(session, args, "console")
+    except ServiceError as exc:
+        session.close(1)
+        raise ConsoleError(str(exc), 1) from None
+    return ConsoleSession(
+        session, command_timeout=args.timeout, stale_after=args.stale, service=service
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

@@ -60,6 +60,7 @@ __all__ = [
     "LINK_QUALITY_WINDOW_S",
     "MAX_STALE_RETRIES",
     "NOMINAL_DRONE_RATE_HZ",
+    "NOT_SENT",
     "NO_ANSWER",
     "OK_RESULTS",
     "PENDING",
@@ -97,6 +98,7 @@ _TX_MEMORY = 1024  # RADIO_TX handles remembered for their TX_STATUS
 PENDING = "pending"
 ACKED = "acked"
 NO_ANSWER = "no_answer"
+NOT_SENT = "not_sent"  # the deadline passed and no attempt ever left the port
 SUPERSEDED = "superseded"
 CANCELLED = "cancelled"
 
@@ -226,9 +228,10 @@ def reserve_epoch(path: str | os.PathLike[str], unix_s: float) -> int:
 class FleetEvent:
     """Something worth a log line or the operator's attention.
 
-    ``kind``: drone_new, drone_reboot, drone_silent, drone_back, telemetry, heartbeat,
+    ``kind``: drone_new, drone_reboot (a higher epoch), drone_restart (a lower sequence
+    with a fresh echo: re-acquired), drone_silent, drone_back, telemetry, heartbeat,
     command, command_sent, ack, stale_retry, command_result, late_ack, unmatched_ack,
-    tx_failed, relay_status, relay_boot, relay_log, epoch. ``level``: debug, info,
+    tx_failed, relay_status, relay_boot, relay_log, link_down, epoch. ``level``: debug, info,
     warning, error. ``data`` holds JSON-ready values."""
 
     time: float
@@ -460,11 +463,14 @@ class DroneResult:
     """One drone's outcome of a command.
 
     ``status``: PENDING, ACKED (``result`` = the ACK's code, ``result_name``, ``detail``),
-    NO_ANSWER (deadline passed without an ACK), SUPERSEDED (a newer command to the drone
-    replaced it) or CANCELLED. ``attempts``: packets that could have reached it (a
-    broadcast counts); ``rtt_s``: from the answered attempt to its ACK."""
+    NO_ANSWER (deadline passed without an ACK), NOT_SENT (deadline passed and no attempt
+    left the port: ``reason`` says why, "link down", "relay not ready" or "drone not heard"),
+    SUPERSEDED (a newer command to the drone replaced it) or CANCELLED. ``attempts``:
+    packets written to the relay that could have reached it (a broadcast counts);
+    ``rtt_s``: from the answered attempt to its ACK."""
 
-    __slots__ = ("attempts", "detail", "drone", "finished_at", "result", "rtt_s", "status")
+    __slots__ = ("attempts", "detail", "drone", "finished_at", "reason", "result", "rtt_s",
+                 "status")  # fmt: skip
 
     def __init__(self, drone: int) -> None:
         self.drone = drone
@@ -474,6 +480,7 @@ class DroneResult:
         self.attempts = 0
         self.rtt_s: float | None = None
         self.finished_at: float | None = None
+        self.reason = ""  # why NOT_SENT
 
     @property
     def result_name(self) -> str | None:
@@ -506,6 +513,8 @@ class DroneResult:
             return f"refused: {self.result_name}" + (f" ({detail})" if detail else "")
         if self.status == NO_ANSWER:
             return f"no answer ({self.attempts} attempt{plural})"
+        if self.status == NOT_SENT:
+            return f"not sent ({self.reason or 'link down'})"
         if self.status == SUPERSEDED:
             return "superseded by a newer command"
         return self.status
@@ -519,6 +528,8 @@ class DroneResult:
             "detail": self.detail,
             "attempts": self.attempts,
             "rtt_s": None if self.rtt_s is None else round(self.rtt_s, 4),
+            **({"reason": self.reason} if self.status == NOT_SENT else {}),
+            "text": self.describe(),
         }
 
     def __repr__(self) -> str:
@@ -601,7 +612,12 @@ class CommandHandle:
         return [d for d, t in sorted(self._targets.items()) if t.result.refused]
 
     def unanswered(self) -> list[int]:
+        """Drones that were sent the command and did not answer."""
         return [d for d, t in sorted(self._targets.items()) if t.result.status == NO_ANSWER]
+
+    def unsent(self) -> list[int]:
+        """Drones the command never reached the port for (link down, relay not ready)."""
+        return [d for d, t in sorted(self._targets.items()) if t.result.status == NOT_SENT]
 
     def cancel(self, now: float | None = None) -> None:
         """Stop retrying: every pending drone ends CANCELLED (and no drone is adopted)."""
@@ -710,6 +726,8 @@ class Fleet:
         self.window = fp.ReplayWindow(64)
         self.drones: dict[int, DroneState] = {}
         self.rejects: dict[str, int] = dict.fromkeys(fp.REJECT_REASONS, 0)
+        self.foreign_fleets: dict[int, int] = {}  # fleet id -> packets (WRONG_FLEET)
+        self._abandoned: dict[int, int] = {}  # drone -> highest epoch left by a restart
         self.tx_failures: dict[str, int] = {}
         self.accepted = 0
         self.ignored = 0  # authentic packets that mean nothing here (a COMMAND from a drone)
@@ -723,6 +741,7 @@ class Fleet:
         self._active: list[CommandHandle] = []
         self._handle_ids = 0
         self._relay_ready_by: float | None = None  # set while waiting for the relay to answer
+        self.link_up = True  # the port to the relay is open (the owner of the link says)
         self._emit("epoch", message=f"ground station epoch {epoch}", data={"epoch": epoch})
 
     # -- small helpers ----------------------------------------------------------------
@@ -822,6 +841,14 @@ class Fleet:
             self.ignored += 1
         return None
 
+    def _count_foreign(self, data: bytes) -> None:
+        try:
+            foreign = fp.decode_unverified(data).fleet_id
+        except fp.FleetFormatError:
+            return  # another fleet's id on a broken packet: counted as WRONG_FLEET only
+        if foreign in self.foreign_fleets or len(self.foreign_fleets) < 64:
+            self.foreign_fleets[foreign] = self.foreign_fleets.get(foreign, 0) + 1
+
     def _reject(self, reason: str | None) -> None:
         self.rejects[reason or fp.MALFORMED] = self.rejects.get(reason or fp.MALFORMED, 0) + 1
 
@@ -829,19 +856,32 @@ class Fleet:
         verdict = fp.verify(frame.data, self.key)
         if not verdict.ok:
             self._reject(verdict.reason)
+            if verdict.reason == fp.WRONG_FLEET:
+                self._count_foreign(frame.data)
             return None
         p = verdict.packet
         assert p is not None
         # The window is checked before the echo and updated only after both pass, so a
         # packet rejected for its echo (a replay from before our restart) moves nothing.
         reason = fp.check_addressing(p, fp.GROUND_STATION_ID)
+        restarted = False
         if reason is None:
             reason = self.window.check(p.src, p.seq)
+            fresh = fp.check_echo(p.echo, self.seq.last) is None
+            if reason == fp.TOO_OLD and fresh:
+                # Below the drone's window, yet its echo names one of our last packets: no
+                # replay can carry that, so the drone restarted without its epoch (NVS
+                # erased, a simulator restarted) and counts from a lower seq.
+                reason, restarted = None, True
+            elif reason is None and not fresh and p.epoch <= self._abandoned.get(p.src, 0):
+                reason = fp.TOO_OLD  # an epoch the drone left when it restarted: a replay
         if reason is None:
             reason = fp.check_epoch(p.echo, self.seq.last)
         if reason is not None:
             self._reject(reason)
             return None
+        if restarted:
+            self._reacquire(p, now)
         self.window.accept(p.src, p.seq)
         self.accepted += 1
         drone = self._update_drone(p, frame, now)
@@ -857,6 +897,26 @@ class Fleet:
         else:
             self.ignored += 1
         return p
+
+    def _reacquire(self, p: fp.FleetPacket, now: float) -> None:
+        self.window.forget(p.src)
+        drone = self.drones[p.src]
+        old, drone.epoch = drone.epoch, p.epoch
+        # packets of the epochs it left are accepted again only with a fresh echo
+        self._abandoned[p.src] = max(self._abandoned.get(p.src, 0), old or 0)
+        drone.reboots += 1
+        drone._history.clear()
+        drone.first_heard = now
+        airborne = drone.mode in _AIRBORNE_MODES
+        self._emit(
+            "drone_restart",
+            p.src,
+            "error" if airborne else "warning",
+            f"drone {p.src} restarted with a lower sequence (epoch {old} -> {p.epoch}): "
+            "re-acquired" + (f"; it was {drone.mode_name}" if airborne else ""),
+            {"old_epoch": old, "epoch": p.epoch, "mode": drone.mode_name},
+            now,
+        )
 
     def _update_drone(self, p: fp.FleetPacket, frame: sl.RadioRx, now: float) -> DroneState:
         drone = self.drones.get(p.src)
@@ -1034,7 +1094,16 @@ class Fleet:
     def link_connected(self, now: float | None = None) -> None:
         """The port to the relay was (re)opened: hold every frame until the relay answers
         (:data:`RELAY_READY_TIMEOUT_S` at most), then send what is pending, once."""
+        self.link_up = True
         self._relay_ready_by = self._now(now) + RELAY_READY_TIMEOUT_S
+
+    def link_lost(self, now: float | None = None) -> None:
+        """The port to the relay is closed: nothing is sent (or counted as an attempt) until
+        :meth:`link_connected`; a command whose deadline passes meanwhile with no attempt
+        made ends NOT_SENT."""
+        if self.link_up:
+            self.link_up = False
+            self._emit("link_down", level="warning", message="link to the relay down", now=now)
 
     @property
     def relay_ready(self) -> bool:
@@ -1153,11 +1222,14 @@ class Fleet:
         frames to send, most urgent first (ABORT, LAND, other commands, heartbeats)."""
         now = self._now(now)
         out: list[sl.RadioTx] = []
-        if self._relay_ready_by is not None:
-            if now < self._relay_ready_by:
-                return out  # the relay has not answered since the port opened
+        if self._relay_ready_by is not None and now >= self._relay_ready_by:
             self._relay_ready_by = None
             self.resend_pending(now)
+        if not self.link_up or self._relay_ready_by is not None:
+            # nothing can go out: deadlines still pass (NOT_SENT if nothing went out)
+            self._expire(now, "link down" if not self.link_up else "relay not ready")
+            self._poll_silence(now)
+            return out
         self._poll_commands(now, out)
         self._poll_heartbeats(now, out)
         self._poll_silence(now)
@@ -1172,6 +1244,9 @@ class Fleet:
         """The clock time at which :meth:`poll` next has something to do (≤ the next
         heartbeat), so a loop can sleep until then or until the link has bytes."""
         now = self._now(now)
+        if not self.link_up:  # only deadlines can pass; the reconnect wakes the loop
+            deadlines = [h.deadline for h in self._active if not h.done]
+            return max(now, min(deadlines, default=now + self.heartbeat_interval))
         if self._relay_ready_by is not None:
             return max(now, self._relay_ready_by)  # or sooner: the relay's answer wakes the loop
         due = now if self._next_heartbeat is None else self._next_heartbeat
@@ -1185,6 +1260,33 @@ class Fleet:
                     continue  # a drone not heard yet: its first packet wakes the loop
                 due = min(due, target.next_at)
         return max(now, due)
+
+    def _finish_unanswered(
+        self, handle: CommandHandle, result: DroneResult, now: float, why: str
+    ) -> None:
+        if result.attempts:
+            result.status = NO_ANSWER
+        else:
+            result.status, result.reason = NOT_SENT, why
+        result.finished_at = now
+        self._emit_result(handle, result, now)
+
+    def _expire(self, now: float, why: str) -> None:
+        for handle in self._active:
+            if now < handle.deadline:
+                continue
+            for target in handle._targets.values():
+                if not target.result.final:
+                    self._finish_unanswered(handle, target.result, now, why)
+        self._retire(now)
+
+    def _retire(self, now: float) -> None:
+        """Stop tracking what is done (an ABORT/LAND to all adopts drones until its deadline)."""
+        self._active = [
+            h
+            for h in self._active
+            if not h.done or (h.broadcast and not h._closed and now < h.deadline)
+        ]
 
     def _poll_commands(self, now: float, out: list[sl.RadioTx]) -> None:
         order = sorted(self._active, key=lambda h: (_PRIORITY.get(h.command.command, 2), h.id))
@@ -1220,9 +1322,7 @@ class Fleet:
                 if result.final:
                     continue
                 if now >= handle.deadline:
-                    result.status = NO_ANSWER
-                    result.finished_at = now
-                    self._emit_result(handle, result, now)
+                    self._finish_unanswered(handle, result, now, "drone not heard")
                     continue
                 if now < target.next_at:
                     continue
@@ -1256,11 +1356,7 @@ class Fleet:
                     },
                     now=now,
                 )
-        self._active = [
-            h
-            for h in self._active
-            if not h.done or (h.broadcast and not h._closed and now < h.deadline)
-        ]
+        self._retire(now)
 
     def _poll_heartbeats(self, now: float, out: list[sl.RadioTx]) -> None:
         if self._next_heartbeat is None:

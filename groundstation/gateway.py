@@ -99,7 +99,18 @@ from groundstation.fleet import (
     result_name,
 )
 from groundstation.link import GroundStation
-from groundstation.session import PROG, Session, SessionError, SessionOptions, add_session_options
+from groundstation.service import FleetService, ServiceError
+from groundstation.session import (
+    PROG,
+    Session,
+    SessionError,
+    SessionOptions,
+    add_service_options,
+    add_session_options,
+    on_sigterm,
+    refuse_if_served,
+    start_service,
+)
 from protocol import fleet as fp
 from protocol import mavlink as mav
 
@@ -607,6 +618,7 @@ class MavlinkGateway:
         command_timeout: float = DEFAULT_TIMEOUT_S,
         wall_clock: Callable[[], float] = time.time,
         report: Callable[[str], None] | None = None,
+        service: FleetService | None = None,
     ) -> None:
         self.endpoints = list(endpoints)
         if not self.endpoints:
@@ -628,6 +640,7 @@ class MavlinkGateway:
             raise ValueError(f"command_timeout: must be a positive number, got {command_timeout!r}")
         self.gs = gs
         self.fleet = gs.fleet
+        self.service = service  # serves send/status/scripts while the gateway runs
         self.tlog = tlog
         self.rate_hz = float(rate_hz)
         self.command_timeout = float(command_timeout)
@@ -663,6 +676,8 @@ class MavlinkGateway:
         if timeout > 0:
             self._wait(now, timeout)
         self.gs.step()
+        if self.service is not None:
+            self.service.pump()
         now = self.gs.clock()
         self._receive(now)
         self._resolve(now)
@@ -698,7 +713,9 @@ class MavlinkGateway:
         wait = max(0.0, due - now)
         if wait <= 0:
             return
-        fds = [ep.fileno() for ep in self.endpoints if ep.fileno() >= 0]
+        fds: list[Any] = [ep.fileno() for ep in self.endpoints if ep.fileno() >= 0]
+        if self.service is not None:
+            fds += self.service.sockets()
         link_fd = _link_fileno(self.gs.link)
         if link_fd is None:
             wait = min(wait, _IDLE_WAIT_S)
@@ -990,6 +1007,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, link_options: bool = True)
     if not link_options:
         return
     add_session_options(parser)
+    add_service_options(parser)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -999,13 +1021,21 @@ def run_from_args(args: argparse.Namespace) -> int:
     prog = f"{PROG} gateway"
     endpoints = list(args.mavlink or [MavlinkEndpoint(DEFAULT_MAVLINK_URL)])
     try:
+        refuse_if_served(args, "gateway")
         session = Session(SessionOptions.from_args(args), "gateway")
     except SessionError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     code = 1
     gateway: MavlinkGateway | None = None
+    service: FleetService | None = None
+    previous_sigterm = on_sigterm(_interrupt)  # SIGTERM ends it as Ctrl-C does
     try:
+        try:
+            service = start_service(session, args, "gateway")
+        except ServiceError as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return code
         try:
             tlog = TlogWriter(args.tlog)
         except OSError as exc:
@@ -1019,6 +1049,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             rate_hz=args.rate,
             command_timeout=args.timeout,
             report=lambda line: print(line, flush=True),
+            service=service,
         )
         try:
             gateway.open()
@@ -1047,4 +1078,7 @@ def run_from_args(args: argparse.Namespace) -> int:
                 tlog_frames=gateway.tlog.frames if gateway.tlog else 0,
             )
             gateway.close()
+        if service is not None:
+            service.close("the gateway stopped")
+        on_sigterm(previous_sigterm)
         session.close(code)

@@ -130,7 +130,12 @@ class RelayLink:
 
     def _open_port(self) -> None:
         try:
-            port = self._opener(self.port, baudrate=self.baudrate, timeout=0, write_timeout=0)
+            # A device is opened exclusively (flock): a second process opening the same USB
+            # serial port would steal half of every frame. URLs (socket://, loop://) have no lock.
+            exclusive = {} if "://" in self.port else {"exclusive": True}
+            port = self._opener(
+                self.port, baudrate=self.baudrate, timeout=0, write_timeout=0, **exclusive
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise LinkError(f"cannot open {self.port}: {exc}") from None
         fd: int | None
@@ -355,6 +360,8 @@ class GroundStation:
         frames = self.link.poll(now)
         for frame in frames:
             self.fleet.handle_frame(frame, now)
+        if not self.link.connected:
+            self.fleet.link_lost(now)  # nothing goes out, nothing counts as an attempt
         outgoing = self.fleet.poll(now)
         if outgoing:
             self.link.send(*outgoing)

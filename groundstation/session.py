@@ -17,6 +17,9 @@ that does not answer).
 from __future__ import annotations
 
 import argparse
+import os
+import signal
+import socket
 import sys
 import time
 from collections.abc import Callable
@@ -34,6 +37,7 @@ from groundstation.link import (
     RelayLink,
 )
 from groundstation.log import DEFAULT_LOG_PATH, FleetLog
+from groundstation.service import DEFAULT_ADDRESS, FleetService, format_address, parse_address
 from protocol import fleet as fp
 
 __all__ = [
@@ -42,17 +46,24 @@ __all__ = [
     "Session",
     "SessionError",
     "SessionOptions",
+    "add_service_options",
     "add_session_options",
+    "default_service_address",
     "firmware_version",
     "load_key",
+    "on_sigterm",
     "package_version",
+    "refuse_if_served",
     "reserve_session_epoch",
+    "service_running",
+    "start_service",
     "warn",
 ]
 
 PROG = "corequad-gs"
 INSECURE_STATE_FILE = "corequad-gs-insecure.epoch"  # --insecure without --state: in the cwd
 USAGE, FAILURE = 2, 1  # the exit statuses of a SessionError
+SERVICE_ENV = "CQ_GS_SERVICE"  # HOST:PORT of the corequad-gs serve the tools use
 
 
 class SessionError(Exception):
@@ -161,6 +172,95 @@ def add_session_options(parser: argparse.ArgumentParser, *, suppress: bool = Fal
     )
 
 
+def service_address(text: str) -> tuple[str, int]:
+    """``--service``'s argparse type: a loopback HOST:PORT."""
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def default_service_address() -> tuple[str, int]:
+    """``$CQ_GS_SERVICE`` if set (HOST:PORT), else 127.0.0.1:5781."""
+    text = os.environ.get(SERVICE_ENV)
+    if not text:
+        return DEFAULT_ADDRESS
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise SessionError(f"${SERVICE_ENV}: {exc}", USAGE) from None
+
+
+def add_service_options(parser: argparse.ArgumentParser, *, suppress: bool = False) -> None:
+    """Add ``--service HOST:PORT`` and ``--no-service``."""
+    parser.add_argument(
+        "--service",
+        metavar="HOST:PORT",
+        type=service_address,
+        default=argparse.SUPPRESS if suppress else None,
+        help=f"the corequad-gs serve to use (default ${SERVICE_ENV}, else 127.0.0.1:5781)",
+    )
+    parser.add_argument(
+        "--no-service",
+        action="store_true",
+        default=argparse.SUPPRESS if suppress else False,
+        help="open the relay's port here even if a service runs",
+    )
+
+
+def on_sigterm(handler: Any) -> Any:
+    """Install ``handler`` for SIGTERM and return the previous one (``None`` leaves it:
+    outside the main thread, where signals cannot be handled, nothing changes)."""
+    if handler is None:
+        return None
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        return None
+
+
+def service_running(address: tuple[str, int]) -> bool:
+    """Whether something accepts connections at the service's address."""
+    try:
+        with socket.create_connection(address, timeout=0.3):
+            return True
+    except OSError:
+        return False
+
+
+def start_service(session: Session, args: argparse.Namespace, tool: str) -> FleetService | None:
+    """The in-process service of a console or a gateway (``--service``, default
+    :func:`default_service_address`): while the tool runs, ``send``, ``status`` and scripts
+    reach the link through it. None with ``--no-service``. :class:`ServiceError` if the
+    address is taken."""
+    if getattr(args, "no_service", False):
+        return None
+    address = getattr(args, "service", None) or default_service_address()
+    service = FleetService(
+        session.gs,
+        address,
+        info={"service": f"{PROG} {tool}", "version": package_version()},
+        log=session.log.write,
+    )
+    service.open()
+    session.log.write("service_start", address=format_address(service.address), tool=tool)
+    return service
+
+
+def refuse_if_served(args: argparse.Namespace, tool: str) -> None:
+    """A console or gateway does not open the relay's port beside a running service (it
+    cannot be a client of one yet): :class:`SessionError` naming it, unless ``--no-service``."""
+    if getattr(args, "no_service", False):
+        return
+    address = getattr(args, "service", None) or default_service_address()
+    if service_running(address):
+        raise SessionError(
+            f"a corequad-gs serve runs at {format_address(address)} and holds the relay's "
+            f"port; the {tool} cannot be its client yet: stop it (the drones fail safe "
+            "without a link), or pass --no-service if it holds another port"
+        )
+
+
 def load_key(options: SessionOptions, warn: Callable[[str], None] = warn) -> fp.FleetKey:
     """The fleet key the options name. :class:`SessionError`: none named (2), both
     ``--key`` and ``--insecure`` (2), a file that cannot be read or parsed (1)."""
@@ -267,7 +367,7 @@ class Session:
             if event.kind in ("link_lost", "link_reconnect_failed"):
                 self._warn(event.message)
             return
-        if event.kind in ("drone_reboot", "relay_boot") or (
+        if event.kind in ("drone_reboot", "drone_restart", "relay_boot") or (
             event.kind in ("relay_status", "relay_log") and event.level in ("warning", "error")
         ):
             self._warn(event.message)

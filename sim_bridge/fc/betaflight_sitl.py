@@ -116,6 +116,10 @@ STANDARD_GRAVITY = 9.80665  # SITL's 1 g (ACC_SCALE = 256/9.80665)
 MAX_FDM_STEP_S = 0.020  # SITL rescales its clock only for 0 < Δsim < 20 ms: FDM above 50 Hz
 RC_MAX_INTERVAL_S = 0.150  # RC frames further apart than this raise RXLOSS
 BOOT_GRACE_S = 5.0  # pwr_on_arm_grace: arming is refused for 5 s (FC time) after boot
+WARMUP_MAX_S = 30.0  # the longest a warm-up waits for SITL's calibration
+
+GENERATIONS = ("master", "4.5")  # the two sitl.c conventions (fdm_packet)
+FIRST_MASTER_API = (1, 47)  # MSP API of 2025.12, the first with src/platform/SIMULATOR
 
 _FDM = struct.Struct(FDM_FORMAT)
 _RC = struct.Struct(RC_FORMAT)
@@ -142,6 +146,7 @@ def fdm_packet(
     pressure_pa: float | None = None,
     *,
     mirror_about: tuple[float, float] | None = None,
+    generation: str = "master",
 ) -> bytes:
     """The 144-byte ``fdm_packet`` of one plant state, with the conventions that matched
     Betaflight's estimate to the plant (protocols.md §9).
@@ -152,7 +157,12 @@ def fdm_packet(
     Gazebo build ignores it and derives the barometer from the altitude field). With
     ``mirror_about`` = (lat°, lon°) the position is sent mirrored about that point, which
     undoes the Gazebo build's own mirroring about the first packet (pass the first packet's
-    true position)."""
+    true position). ``generation``: whose ``sitl.c`` reads the packet, :data:`GENERATIONS`
+    (``"master"``: src/platform/SIMULATOR, 2025.12 and later; ``"4.5"``:
+    src/main/target/SITL of 4.5 and earlier, which negates the yaw rate and sets its attitude
+    straight from the packet's quaternion)."""
+    if generation not in GENERATIONS:
+        raise ValueError(f"generation {generation!r}: expected one of {', '.join(GENERATIONS)}")
     values = (t_s, *rates_frd, *specific_force_frd, *attitude_rpy, *vel_ned, *pos_ned)
     if len(values) != 16:
         raise ValueError(f"fdm_packet: expected 1 + 5×3 values, got {len(values)}")
@@ -180,6 +190,14 @@ def fdm_packet(
     # (The in-tree harness says the same: pitch and yaw negated from nose-down/CW rates.)
     gyro = (p, q, -r)
     quat = _packet_quaternion(*attitude_rpy)
+    if generation == "4.5":
+        # 4.5's sitl.c reads yaw = −pkt[2] (roll and pitch as master), so CCW-positive yaw is
+        # +r_FRD; and it takes the packet quaternion as its own attitude (imuSetAttitudeQuat,
+        # no USE_IMU_CALC, no Gazebo re-framing). Measured on 4.5.5: the body FRD → NED
+        # quaternion reads back as MSP_ATTITUDE roll +φ, pitch −θ (nose down positive, as
+        # master's estimate) and heading ψ; its FLU → NWU form reads pitch and yaw inverted.
+        gyro = (p, q, r)
+        quat = _quat_zyx(*attitude_rpy)
     # Velocity ENU (SITL: N = [1], E = [0], D = −[2]); position (lon°, lat°, alt m).
     data = _FDM.pack(t_s, *gyro, *accel, *quat, ve, vn, -vd, lon, lat, alt, pressure_pa)
     return data
@@ -338,6 +356,7 @@ class BetaflightSitl:
         spin_s: float = 0.0,
         min_gap_ratio: float = MIN_GAP_RATIO,
         mirror_gps: bool = False,
+        generation: str = "master",
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
@@ -368,6 +387,9 @@ class BetaflightSitl:
             raise ValueError(f"min_gap_ratio {min_gap_ratio!r} is not in [0, 1]")
         self.min_gap_ratio = min_gap_ratio
         self.mirror_gps = mirror_gps
+        if generation not in GENERATIONS:
+            raise ValueError(f"generation {generation!r}: expected one of {', '.join(GENERATIONS)}")
+        self.generation = generation  # whose sitl.c reads the packets (fdm_packet)
         self._clock = clock
         self._sleep = sleep
         self.counters = SitlCounters()
@@ -434,8 +456,11 @@ class BetaflightSitl:
             if self._gps_origin is None:
                 self._gps_origin = world.geodetic(*pos)[:2]
             origin = self._gps_origin
-        self._transmit(t_s, fdm_packet(t_s, rates, f_body, att, vel, pos, world,
-                                       mirror_about=origin))  # fmt: skip
+        packet = fdm_packet(
+            t_s, rates, f_body, att, vel, pos, world,
+            mirror_about=origin, generation=self.generation,
+        )  # fmt: skip
+        self._transmit(t_s, packet)
         return True
 
     def send_fdm(self, t_s: float, packet: bytes) -> bool:
@@ -533,6 +558,10 @@ class BetaflightSitl:
             if m is None:
                 c.bad += 1
                 continue
+            if self.generation == "4.5":
+                # 4.5's sitl.c sends the motors in the Gazebo ArduCopter plugin's order:
+                # packet [0..3] = M2, M3, M4, M1 (pwmCompleteMotorUpdate); master sends M1..M4
+                m = (m[3], m[0], m[1], m[2])
             c.replies += 1
             self._note_reply(arrival)
             if newest is not None:
@@ -624,6 +653,49 @@ class BetaflightSitl:
 
 
 # -- SITL's own clock ------------------------------------------------------------------------
+
+
+def generation_for(api_version: tuple[int, int]) -> str:
+    """The ``sitl.c`` conventions of the Betaflight whose MSP API version this is (4.5.5 is
+    1.46 and has src/main/target/SITL; 2025.12 is 1.47 and moved SITL to
+    src/platform/SIMULATOR; verified against 4.5.5 and master 301d01a)."""
+    return "master" if tuple(api_version) >= FIRST_MASTER_API else "4.5"
+
+
+def _ask(host: str, port: int, cmd: int, timeout_s: float) -> dict[str, Any]:
+    """One MSP request over a short connection of its own; the reply's fields."""
+    parser = msp.MspParser(msp.DIR_REPLY + msp.DIR_ERROR)
+    deadline = time.monotonic() + timeout_s
+    with socket.create_connection((host, port), timeout=timeout_s) as sock:
+        sock.sendall(msp.encode_request(cmd))
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise OSError(f"no {msp.command_name(cmd)} from {host}:{port} in {timeout_s:g} s")
+            sock.settimeout(left)
+            data = sock.recv(1024)
+            if not data:
+                raise OSError(f"{host}:{port} closed the connection")
+            for frame in parser.feed(data):
+                if frame.cmd == cmd:
+                    return msp.decode_payload(cmd, bytes(frame.payload))
+
+
+def identify(host: str, port: int, timeout_s: float = 3.0) -> tuple[int, int]:
+    """SITL's MSP API version, asked over one short connection to its MSP port (before the
+    firmware's link opens it). ``OSError`` if SITL does not answer."""
+    f = _ask(host, port, msp.MSP_API_VERSION, timeout_s)
+    return (f["apiVersionMajor"], f["apiVersionMinor"])
+
+
+def arming_flags(host: str, port: int, timeout_s: float = 3.0) -> list[str]:
+    """The names of what keeps SITL from arming now (MSP_STATUS_EX), asked as
+    :func:`identify` asks."""
+    api = identify(host, port, timeout_s)
+    f = _ask(host, port, msp.MSP_STATUS_EX, timeout_s)
+    return msp.arming_disable_flag_names(
+        f["armingDisableFlags"], f["armingDisableFlagsCount"], api_version=api
+    )
 
 
 class FcClockProbe:
@@ -783,6 +855,16 @@ class SitlFc:
         from sim_bridge.links import open_link
 
         options = dict(ports)
+        if "generation" not in options:  # whose sitl.c: from the MSP API version SITL reports
+            port = options.get("msp_port", TCP_BASE_PORT + MSP_UART)
+            try:
+                self.api_version = identify(host, port)
+            except OSError as exc:
+                raise ValueError(
+                    f"Betaflight SITL at {host}:{port} did not identify itself ({exc}); is "
+                    "SITL running? see docs/betaflight-sitl.md"
+                ) from None
+            options["generation"] = generation_for(self.api_version)
         self.fdm_every = int(options.pop("fdm_every", 2))
         probe_port = options.pop("probe_port", TCP_BASE_PORT + PROBE_UART)
         warmup_s = float(options.pop("warmup_s", BOOT_GRACE_S + 0.5))
@@ -791,6 +873,10 @@ class SitlFc:
         self.sitl = BetaflightSitl(host, **options)
         self.world = world
         self._ticks = 0
+        self.offset_s = 0.0  # SITL's packet time at the run's t = 0 (after the warm-up)
+        self.warmup_s = 0.0
+        if plant is not None and warmup_s > 0:
+            self._warm_up(plant, warmup_s)
         try:
             self.uart = open_link(self.sitl.msp_url, baud=params["fc.baud"])
         except OSError as exc:
@@ -800,16 +886,32 @@ class SitlFc:
                 "is SITL running? see docs/betaflight-sitl.md"
             ) from None
         self.probe = None if probe_port is None else FcClockProbe(host, probe_port)
-        if plant is not None and warmup_s > 0:
-            self._warm_up(plant, warmup_s)
 
     def _warm_up(self, plant: Plant, seconds: float) -> None:
-        """The plant at rest for ``seconds`` before t = 0, at the packets' pace."""
+        """The plant at rest for ``seconds``, at the packets' pace, and on (at most
+        ``WARMUP_MAX_S``) while SITL still reports BOOT_GRACE_TIME or CALIBRATING: 4.5's
+        sensor calibration ends some 11 s after boot, master's within its 5 s grace."""
         period = self.fdm_every * 1e-3
-        n = round(seconds / period)
-        for k in range(n, 0, -1):
-            self.sitl.exchange(-k * period, plant, self.world)
+        k, t, check_at = 0, 0.0, seconds
+        while True:
+            self.sitl.exchange(t, plant, self.world)
+            k += 1
+            t = k * period
+            if t >= check_at:
+                if t >= WARMUP_MAX_S or not self._still_starting():
+                    break
+                check_at = t + 0.5
         self.sitl.poll_motors()
+        self.offset_s = self.warmup_s = t
+
+    def _still_starting(self) -> bool:
+        """Whether SITL still refuses to arm for its boot grace or a calibration (asked over
+        a short MSP connection: the firmware's link has not opened the port yet)."""
+        try:
+            flags = arming_flags(self.sitl.host, self.sitl.msp_port)
+        except OSError:
+            return True
+        return bool({"BOOT_GRACE_TIME", "CALIBRATING"} & set(flags))
 
     def pwm(self, now_us, cmd, fw, rates, f_body, plant):
         k = self._ticks
@@ -817,11 +919,14 @@ class SitlFc:
         t = now_us * 1e-6
         if self.probe is not None:
             self.probe.poll(t)
-        return self.sitl.exchange(t, plant, self.world, send=k % self.fdm_every == 0)
+        send = k % self.fdm_every == 0
+        return self.sitl.exchange(t + self.offset_s, plant, self.world, send=send)
 
     def metrics(self) -> dict[str, Any]:
         st = self.sitl.stats()
         out = {
+            "sitl_generation": self.sitl.generation,
+            "sitl_warmup_s": round(self.warmup_s, 3),
             "sitl_reply_fraction": st.get("reply_fraction"),
             "sitl_latency_median_s": st.get("latency_median_s"),
             "sitl_send_ratio_p50": st.get("send_ratio_p50"),

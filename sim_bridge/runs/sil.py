@@ -495,6 +495,8 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     if "control_kept" not in metrics:
         metrics["control_kept"] = metrics["airborne"] and crashed_at is None
     metrics.update(fc.metrics())
+    if fc_link is not None:
+        metrics.update(_fc_link_metrics(fc_link))
     if pacer is not None:
         metrics.update(pacer.report().to_dict())
     metrics["health_events"] = [f"{t_s:.2f} {name}" for t_s, name in health_events]
@@ -505,6 +507,17 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
     failure = _failure(metrics, last_arm, fc_link)
     return SilResult(config, scenario, series, contacts, metrics, mode_changes, failure,
                      interrupted)  # fmt: skip
+
+
+def _fc_link_metrics(fc_link: Any) -> dict[str, Any]:
+    """What the firmware learned of its flight controller: who it is and the accelerometer
+    scale it found at rest (docs/flight-logic.md)."""
+    api = getattr(fc_link, "api_version", None)
+    return {
+        "fc_identified": getattr(fc_link, "variant", "") or None,
+        "fc_api_version": None if api is None else f"{api[0]}.{api[1]}",
+        "fc_acc_lsb_per_g": getattr(fc_link, "acc_lsb_per_g", None),
+    }
 
 
 def _flight_metrics(series, armed_ticks: int, top_m: float, params: Params) -> dict[str, Any]:

@@ -38,10 +38,13 @@ from sim_bridge.fc.betaflight_sitl import MSP_UART, TCP_BASE_PORT
 
 __all__ = [
     "CONFIG",
+    "CONFIG_4_5",
     "IN_NAMESPACE_ENV",
     "SitlError",
+    "has_config_option",
     "private_network_command",
     "provision",
+    "provision_over_cli",
     "reexec_in_private_network",
     "running_sitl",
 ]
@@ -60,6 +63,20 @@ save
 ARM on AUX1 and ANGLE on AUX2 at 1700–2100 µs, the thesis's propeller directions, MSP on
 UART2 for the clock probe. Master's CLI names ports by feature (``msp_uart_2``); 4.5 and
 older have the ``serial`` command instead and their SITL defaults to RX_MSP already."""
+
+CONFIG_4_5 = """\
+# corequad: what the ESP32 firmware needs of Betaflight 4.5 (docs/betaflight-sitl.md)
+aux 0 0 0 1700 2100 0 0
+aux 1 1 1 1700 2100 0 0
+set yaw_motors_reversed = ON
+set motor_pwm_protocol = PWM
+serial 1 1 115200 57600 0 115200
+save
+"""
+"""The same for a 4.5 SITL, typed into its CLI over TCP 5761 (4.5's SITL has no
+``--config``): it reads RC over MSP by default; its motor protocol defaults to DISABLED (no
+DSHOT in SITL: arming refused with MOTOR_PROTOCOL), so PWM; ``serial 1 1 …`` puts MSP on
+UART2 (port identifier 1, function mask 1 = MSP)."""
 
 IN_NAMESPACE_ENV = "COREQUAD_SITL_NETNS"  # set in the re-executed run: already private
 CONFIG_FILE = "corequad-sitl.txt"
@@ -90,10 +107,20 @@ def private_network_command(argv: Sequence[str]) -> list[str]:
     return [unshare, *user, "-n", "sh", "-c", script, "sh", *argv]
 
 
+def has_config_option(binary: str | os.PathLike[str]) -> bool:
+    """Whether this SITL build takes ``--config FILE`` (master does; 4.5 takes its first
+    argument as the simulator's IP address and would start, not provision)."""
+    return b"--config" in Path(binary).read_bytes()
+
+
 def provision(binary: str | os.PathLike[str], workdir: str | os.PathLike[str]) -> Path:
     """Write :data:`CONFIG` into ``workdir`` and apply it with ``binary --config`` (in a
-    private network: SITL binds its ports while it provisions); returns ``eeprom.bin``."""
+    private network: SITL binds its ports while it provisions); returns ``eeprom.bin``. A
+    SITL without ``--config`` (4.5) is provisioned through its CLI instead
+    (:func:`provision_over_cli`)."""
     exe = _check_binary(binary)
+    if not has_config_option(exe):
+        return provision_over_cli(exe, workdir)
     wd = Path(workdir)
     wd.mkdir(parents=True, exist_ok=True)
     (wd / CONFIG_FILE).write_text(CONFIG, encoding="utf-8")
@@ -115,6 +142,93 @@ def provision(binary: str | os.PathLike[str], workdir: str | os.PathLike[str]) -
     if rejected:
         raise SitlError(f"SITL refused a configuration line: {rejected[0].strip()}")
     return eeprom
+
+
+def provision_over_cli(binary: str | os.PathLike[str], workdir: str | os.PathLike[str]) -> Path:
+    """Start SITL in ``workdir``, type :data:`CONFIG_4_5` into its CLI on TCP 5761 ("#"
+    enters the CLI, each line is answered before the next; ``save`` writes ``eeprom.bin``
+    and SITL exits, as a board reboots), and return ``eeprom.bin``. Only inside the private
+    network: this process must reach SITL's port."""
+    if os.environ.get(IN_NAMESPACE_ENV) != "1":
+        raise SitlError("a SITL without --config is provisioned inside the private network "
+                        "only (run it with --sitl, or provision it by hand)")  # fmt: skip
+    exe = _check_binary(binary)
+    wd = Path(workdir)
+    wd.mkdir(parents=True, exist_ok=True)
+    (wd / CONFIG_FILE).write_text(CONFIG_4_5, encoding="utf-8")
+    transcript: list[str] = []
+    with (wd / "provision.log").open("w", encoding="utf-8") as log:
+        proc = subprocess.Popen([str(exe)], cwd=wd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            _wait_for_port(TCP_BASE_PORT + MSP_UART, proc, START_TIMEOUT_S)
+            time.sleep(0.2)  # the port check was a client of its own: let SITL drop it
+            with socket.create_connection(("127.0.0.1", TCP_BASE_PORT + MSP_UART), 5.0) as cli:
+                transcript.append(_cli_exchange(cli, "#"))
+                for line in CONFIG_4_5.splitlines():
+                    if not line.strip() or line.startswith("#"):
+                        continue
+                    if line.strip() == "save":
+                        transcript.append(_cli_save(cli))
+                        break
+                    answer = _cli_exchange(cli, line)
+                    transcript.append(answer)
+                    if "###ERROR" in answer or "Invalid" in answer:
+                        raise SitlError(f"SITL refused a configuration line: {line!r}: "
+                                        f"{answer.strip().splitlines()[-2:]}")  # fmt: skip
+            try:
+                proc.wait(10)  # save: the configuration written, SITL resets (exits)
+            except subprocess.TimeoutExpired:
+                raise SitlError("SITL did not reset after save in its CLI") from None
+        except OSError as exc:
+            raise SitlError(f"provisioning {exe} through its CLI failed: {exc}") from None
+        finally:
+            log.write("\n".join(transcript))
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+    eeprom = wd / EEPROM
+    if not eeprom.is_file():
+        raise SitlError(f"SITL's CLI did not save {eeprom}")
+    return eeprom
+
+
+def _cli_save(sock: socket.socket, timeout_s: float = 10.0) -> str:
+    """``save``, and what SITL says until it resets (it closes the connection)."""
+    sock.sendall(b"save\n")
+    out = b""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        sock.settimeout(max(0.01, deadline - time.monotonic()))
+        try:
+            data = sock.recv(4096)
+        except TimeoutError:
+            continue
+        except OSError:
+            break  # reset by the rebooting SITL
+        if not data:
+            break
+        out += data
+    return out.decode("ascii", "replace")
+
+
+def _cli_exchange(sock: socket.socket, line: str, timeout_s: float = 5.0) -> str:
+    """Send one CLI line and read until the CLI prompts again ("\n# ")."""
+    sock.sendall(line.encode() + (b"" if line == "#" else b"\n"))  # "#" alone enters the CLI
+    out = b""
+    deadline = time.monotonic() + timeout_s
+    while not out.endswith(b"\n# "):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SitlError(f"SITL's CLI did not answer {line!r} (got {out[-80:]!r})")
+        sock.settimeout(left)
+        try:
+            data = sock.recv(4096)
+        except TimeoutError:
+            continue
+        if not data:
+            raise SitlError(f"SITL closed its CLI after {line!r}")
+        out += data
+    return out.decode("ascii", "replace")
 
 
 def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float) -> None:

@@ -99,6 +99,8 @@ class FakeDrone:
             result, detail = fp.STALE_COMMAND, fp.STALE_DETAIL[fresh]
         elif cmd.command in self.refuse:
             result, detail = self.refuse[cmd.command]
+        elif cmd.command in (fp.TAKEOFF, fp.GOTO) and self.mode == 0:
+            result, detail = fp.NOT_ARMED, 0  # as the commander: arm first
         else:
             result, detail = fp.ACCEPTED, 0
             self.executed.append(cmd)
@@ -239,6 +241,16 @@ class FakeRelay:
 
     def commands(self) -> list[tuple[bytes, fp.FleetPacket]]:
         return [(mac, p) for mac, p in self.radio_tx if p is not None and p.type == fp.COMMAND]
+
+
+@pytest.fixture(autouse=True)
+def no_ground_service(monkeypatch):
+    """No test reaches a corequad-gs serve that happens to run on this machine: the tools'
+    default service address is a loopback port nobody listens on."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setenv("CQ_GS_SERVICE", f"127.0.0.1:{port}")
 
 
 @pytest.fixture

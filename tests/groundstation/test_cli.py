@@ -43,7 +43,11 @@ def free_port() -> int:
 
 
 def one_line(text: str) -> str:
-    lines = text.strip().splitlines()
+    """The one error line (the warning that a take-off without a service will fail safe
+    is not an error line; test_service checks it)."""
+    lines = [
+        line for line in text.strip().splitlines() if "warning: no corequad-gs serve" not in line
+    ]
     assert len(lines) == 1, lines
     return lines[0]
 
@@ -167,7 +171,7 @@ def test_send_to_all_with_no_drones_is_a_failed_job(tmp_path, key_file, capsys, 
             "--log", str(tmp_path / "l.jsonl"),
         ])  # fmt: skip
     assert code == 1
-    assert "no drone answered" in one_line(capsys.readouterr().err)
+    assert "no drones heard on socket://127.0.0.1:" in one_line(capsys.readouterr().err)
 
 
 # -- status -------------------------------------------------------------------------------
@@ -324,7 +328,8 @@ def test_relay_link_reconnects_with_backoff():
     failures = [0]
 
     def opener(port, **kw):
-        assert kw == {"baudrate": 115200, "timeout": 0, "write_timeout": 0}
+        # a device is opened exclusively: a second process would steal its frames
+        assert kw == {"baudrate": 115200, "timeout": 0, "write_timeout": 0, "exclusive": True}
         if failures[0] > 0:
             failures[0] -= 1
             raise serial.SerialException(f"could not open port {port}: No such device")
@@ -430,3 +435,10 @@ def test_options_may_come_before_the_send_command(
         ])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     assert drone.executed == [fp.Command.goto(3000, -1500, -2000, -9000, 1500)]
+
+
+def test_the_table_says_a_failsafe_goes_on_after_its_cause_cleared():
+    row = {"id": 4, "mode": "FAILSAFE", "health": [], "position_ned_m": [1.0, 2.0, -1.5]}
+    lines = cli.format_table([row, {**row, "id": 5, "health": ["GROUND_LINK_LOST"]}])
+    assert lines.splitlines()[1].endswith("FAILSAFE, cause cleared: command it")
+    assert lines.splitlines()[2].endswith("GROUND_LINK_LOST")

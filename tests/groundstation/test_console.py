@@ -105,8 +105,17 @@ def test_table_takeoff_abort_key_and_fleet_log(tmp_path, key_file, fake_drone, f
                 assert relay.url in status and "connected" in status and "3 drones" in status
 
                 await type_line(pilot, "takeoff all --alt 3")  # typed, key by key
-                assert await until(pilot, lambda: all(d.executed for d in drones))
-                assert all(d.executed == [fp.Command.takeoff(3000)] for d in drones)
+                takeoff = fp.Command.takeoff(3000)
+                assert await until(
+                    pilot, lambda: all(d.executed and d.executed[-1] == takeoff for d in drones)
+                )
+                # drone 3 was disarmed: the console armed it first, as QGroundControl does
+                assert ("hint", "arming drone 3 first") in app.messages
+                assert [d.executed for d in drones] == [
+                    [takeoff],
+                    [takeoff],
+                    [fp.Command.arm(), takeoff],
+                ]
                 assert await until(
                     pilot, lambda: sum("TAKEOFF: ACCEPTED" in t for _, t in app.messages) == 3
                 )
@@ -143,16 +152,18 @@ def test_table_takeoff_abort_key_and_fleet_log(tmp_path, key_file, fake_drone, f
     kinds = Counter(r["event"] for r in records)
     assert records[0]["event"] == "session_start" and records[0]["cli"] == "console"
     assert records[-1]["event"] == "session_end" and records[-1]["exit"] == 0
-    assert kinds["ack"] == 6 and kinds["command_result"] >= 6 and kinds["telemetry"] > 10
+    assert kinds["ack"] == 7 and kinds["command_result"] >= 7 and kinds["telemetry"] > 10
+    assert kinds["service_start"] == 1  # send/status reached the link through the console
     commands = [r for r in records if r["event"] == "command"]
-    assert [c["command"] for c in commands] == ["TAKEOFF", "GOTO", "ABORT"]
-    assert commands[0]["targets"] == [1, 2, 3] and commands[0]["args"] == {"altitude_mm": 3000}
-    assert commands[2]["broadcast"] is True
+    assert [c["command"] for c in commands] == ["ARM", "TAKEOFF", "GOTO", "ABORT"]
+    assert commands[0]["targets"] == [3]
+    assert commands[1]["targets"] == [1, 2, 3] and commands[1]["args"] == {"altitude_mm": 3000}
+    assert commands[3]["broadcast"] is True
     inputs = [r["text"] for r in records if r["event"] == "console_input"]
     assert inputs == ["takeoff all --alt 3", "goto 9 10 0 -2"]
     assert kinds["console_abort_key"] == 1 and kinds["console_cancel"] == 1
     acks = [r for r in records if r["event"] == "ack"]
-    assert Counter(a["command"] for a in acks) == {"TAKEOFF": 3, "ABORT": 3}
+    assert Counter(a["command"] for a in acks) == {"ARM": 1, "TAKEOFF": 3, "ABORT": 3}
     assert all(a["result"] == "ACCEPTED" for a in acks)
 
 

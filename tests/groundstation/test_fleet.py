@@ -18,6 +18,7 @@ from groundstation.fleet import (
     ACKED,
     DEFAULT_RETRY,
     NO_ANSWER,
+    NOT_SENT,
     PENDING,
     SUPERSEDED,
     Fleet,
@@ -496,6 +497,90 @@ def test_a_relay_that_never_answers_is_written_to_after_the_timeout():
     assert fleet.poll() == []
     clock.t += 0.01
     assert len(commands(fleet.poll())) == 1 and fleet.relay_ready
+
+
+def test_a_command_while_the_link_is_down_is_not_sent_and_says_so():
+    """The console once reported "ABORT: no answer (21 attempts)" with the port closed:
+    nothing had left it. Attempts count only what was written to the relay."""
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    fleet.handle_frame(Drone(1).telemetry())
+    fleet.poll()
+    fleet.link_lost()
+    handle = fleet.command(fp.Command.abort(), "all", timeout=1.0)
+    frames = run(fleet, clock, clock.t + 1.5)
+    assert frames == []
+    result = handle.results[1]
+    assert result.status == NOT_SENT and result.attempts == 0
+    assert result.describe() == "not sent (link down)"
+    assert handle.unsent() == [1] and handle.unanswered() == []
+    kinds = [e.kind for e in fleet.drain_events()]
+    assert "command_sent" not in kinds and kinds.count("link_down") == 1
+    assert handle.as_dict()["results"][0]["reason"] == "link down"
+
+
+def test_a_link_back_before_the_deadline_sends_the_command_once_the_relay_answers():
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    drone = Drone(1)
+    fleet.handle_frame(drone.telemetry())
+    fleet.link_lost()
+    handle = fleet.command(fp.Command.arm(), 1, timeout=5.0)
+    assert run(fleet, clock, clock.t + 1.0, step=0.1) == []
+    fleet.link_connected()
+    fleet.handle_frame(_relay_status(0, 1000))
+    sent = commands(fleet.poll())
+    assert len(sent) == 1 and handle.results[1].attempts == 1
+    fleet.handle_frame(drone.ack(sent[0][1]))
+    assert handle.ok
+
+
+def test_a_command_to_a_drone_never_heard_is_not_sent_for_that_reason():
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    handle = fleet.command(fp.Command.takeoff(2000), 5, timeout=1.0)  # needs a fresh echo
+    assert commands([frame for _, frame, _ in run(fleet, clock, clock.t + 1.5)]) == []
+    assert handle.results[5].describe() == "not sent (drone not heard)"
+
+
+def test_a_drone_restarted_with_a_lower_sequence_is_reacquired_once_it_hears_us():
+    """A drone whose NVS epoch did not survive (a SIL restarted) counts from below its
+    window: its packets are TOO_OLD until one carries an echo of our recent packets (it
+    heard our 1 Hz broadcast heartbeat), which no replay could carry."""
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    old = Drone(2, epoch=7)
+    for _ in range(20):
+        fleet.handle_frame(old.telemetry(mode=3, down_mm=-2000))
+    replay = old.telemetry()  # recorded now, replayed after the restart
+    fleet.poll()
+    fleet.drain_events()
+    restarted_at = clock.t
+    new = Drone(2, epoch=1)
+    fleet.handle_frame(new.telemetry(mode=0))  # echo 0: it has heard nothing yet
+    assert fleet.rejects[fp.TOO_OLD] == 1
+    heard, unheard_packets = None, 1
+    while heard is None:
+        clock.t = round(clock.t + 0.1, 6)
+        for frame in fleet.poll():
+            if new.hear(frame) is not None:
+                heard = clock.t
+        fleet.handle_frame(new.telemetry(mode=0))  # 10 Hz telemetry
+        unheard_packets += heard is None
+    assert heard - restarted_at <= 1.0 + 1e-9  # the next broadcast heartbeat
+    assert fleet.rejects[fp.TOO_OLD] == unheard_packets  # then the first one is accepted
+    events = [e for e in fleet.drain_events() if e.kind == "drone_restart"]
+    assert len(events) == 1 and events[0].level == "error"  # it was flying (HOLD)
+    assert "epoch 7 -> 1" in events[0].message
+    assert fleet.drones[2].epoch == 1 and fleet.drones[2].reboots == 1
+    assert fleet.echo(2) == new.seq.last
+    before = fleet.rejects[fp.TOO_OLD]
+    fleet.handle_frame(replay)  # the epoch it left: rejected without a fresh echo
+    assert fleet.rejects[fp.TOO_OLD] == before + 1 and fleet.drones[2].epoch == 1
+    fleet.handle_frame(Drone(2, epoch=8).telemetry())  # a real reboot, to a new epoch
+    assert fleet.drones[2].epoch == 8
+    fleet.handle_frame(new.telemetry(mode=0))
+    assert fleet.rejects[fp.TOO_OLD] == before + 1 and fleet.accepted > 20
 
 
 def test_command_arguments_are_checked():

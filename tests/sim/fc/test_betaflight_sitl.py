@@ -35,6 +35,7 @@ from sim_bridge.fc.betaflight_sitl import (
     BetaflightSitl,
     FcClockProbe,
     fdm_packet,
+    generation_for,
     parse_servo_packet,
     parse_servo_packet_raw,
     rc_packet,
@@ -680,3 +681,64 @@ def test_the_clock_probe_says_why_it_measured_nothing():
     probe.poll(0.0)
     assert probe.error.startswith(f"no MSP port at 127.0.0.1:{port}")
     assert probe.stats()["fc_clock_ratio_p50"] is None
+
+
+# -- 4.5's sitl.c (src/main/target/SITL/sitl.c at 4.5.5) ---------------------------------------
+
+
+def _quat_to_bf_euler_deg(q):
+    """Betaflight 4.5's imuSetAttitudeQuat + imuUpdateEulerAngles as measured on 4.5.5 SITL:
+    MSP_ATTITUDE roll, pitch (nose down +), heading, of the packet quaternion."""
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return math.degrees(roll), -math.degrees(pitch), math.degrees(yaw) % 360
+
+
+@pytest.mark.parametrize(
+    ("att_deg", "msp_deg"),
+    [((10, 0, 0), (10, 0, 0)), ((0, 10, 0), (0, -10, 0)), ((0, 0, 30), (0, 0, 30))],
+)
+def test_a_4_5_packet_carries_the_attitude_4_5_reads_back(att_deg, msp_deg):
+    """4.5.5 SITL, fed a still attitude, answered MSP_ATTITUDE roll 100, pitch −100 (nose
+    up 10°), heading 30 (docs/betaflight-sitl.md §9): the quaternion is body FRD → NED."""
+    att = tuple(DEG(a) for a in att_deg)
+    raw = struct.unpack(FDM_FORMAT, fdm_packet(0.0, (0, 0, 0), (0, 0, -9.80665), att, (0, 0, 0),
+                                               (0, 0, 0), World(), generation="4.5"))  # fmt: skip
+    got = _quat_to_bf_euler_deg(raw[7:11])
+    assert got[:2] == pytest.approx(msp_deg[:2], abs=1e-9)
+    assert got[2] == pytest.approx(msp_deg[2] % 360, abs=1e-9)
+
+
+def test_4_5_reads_the_yaw_rate_with_the_other_sign():
+    rates = (0.1, 0.2, 0.3)
+    master = struct.unpack(FDM_FORMAT, fdm_packet(0.0, rates, *still()[1:], (0, 0, 0), (0, 0, 0),
+                                                  World()))  # fmt: skip
+    v45 = struct.unpack(FDM_FORMAT, fdm_packet(0.0, rates, *still()[1:], (0, 0, 0), (0, 0, 0),
+                                               World(), generation="4.5"))  # fmt: skip
+    # 4.5: x = +pkt[0], y = −pkt[1], z = −pkt[2]; master: z = +pkt[2]; both want CCW +
+    assert master[1:4] == (0.1, 0.2, -0.3) and v45[1:4] == (0.1, 0.2, 0.3)
+    assert master[4:7] == v45[4:7]  # the accelerometer is read alike
+    with pytest.raises(ValueError, match="generation"):
+        fdm_packet(0.0, rates, *still()[1:], (0, 0, 0), (0, 0, 0), World(), generation="4.4")
+
+
+def test_4_5_motors_come_in_the_gazebo_plugins_order(peer_factory):
+    """4.5's pwmCompleteMotorUpdate sends M2, M3, M4, M1; the bridge puts them back."""
+    world, plant = World(), Plant()
+    peer = peer_factory()
+    with BetaflightSitl(fdm_port=peer.port, servo_port=0, generation="4.5") as sitl:
+        peer.start(sitl.servo_address)
+        assert sitl.send_state(0.0, plant, world)
+        wait_for(lambda: sitl.poll_motors() is not None)
+        got = sitl.motors
+    m = bf_motors(0)  # what the peer sent, as packet slots 0..3
+    assert got == betaflight_to_thesis((m[3], m[0], m[1], m[2]))
+
+
+def test_the_generation_follows_the_msp_api_version():
+    assert generation_for((1, 46)) == "4.5"  # 4.5.5
+    assert generation_for((1, 45)) == "4.5"
+    assert generation_for((1, 47)) == "master"  # 2025.12: src/platform/SIMULATOR
+    assert generation_for((1, 49)) == "master"  # master 301d01a

@@ -85,7 +85,7 @@ class FakeSitl:
     def __init__(self):
         self.tcp = socket.socket()
         self.tcp.bind(("127.0.0.1", 0))
-        self.tcp.listen(1)
+        self.tcp.listen(2)
         self.probe = socket.socket()
         self.probe.bind(("127.0.0.1", 0))
         self.probe.listen(1)
@@ -120,6 +120,12 @@ class FakeSitl:
         fdm = bad = 0
         last, increasing = -1.0, True
         while not self.stop.is_set():
+            if select.select([self.tcp], [], [], 0)[0]:
+                # SITL's TCP UART serves its newest client: the runner identifies SITL over a
+                # short connection of its own (MSP_API_VERSION) before the firmware's link
+                conn.close()
+                conn, _ = self.tcp.accept()
+                fc.uart = _SocketUart(conn)
             if probe is None and select.select([self.probe], [], [], 0)[0]:
                 probe, _ = self.probe.accept()
                 probe.setblocking(False)
@@ -128,6 +134,9 @@ class FakeSitl:
             try:
                 data, _ = self.udp.recvfrom(2048)
             except TimeoutError:
+                if fdm == 0:  # SITL answers MSP before the plant's first packet too
+                    fc.step(round(clock.now() * 1e6), (0.0, 0.0, 0.0), (0.0, 0.0, -9.80665),
+                            (0.0, 0.0, 0.0))  # fmt: skip
                 continue
             if len(data) != 144:
                 bad += 1
