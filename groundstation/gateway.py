@@ -13,12 +13,14 @@ heartbeating, so the ground station shows the link lost.
 
 What each system sends (``rate_hz``, default 5 Hz, for all but HEARTBEAT):
 
-- HEARTBEAT at 1 Hz: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_GENERIC; ``base_mode`` =
-  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, plus MAV_MODE_FLAG_SAFETY_ARMED in every mode but
-  DISARMED; ``custom_mode`` = the fleet mode code (``protocol.fleet.MODE_NAMES``);
-  ``system_status`` STANDBY on the ground (DISARMED, ARMED, LANDED), ACTIVE flying
-  (TAKEOFF, HOLD, GOTO, LAND, MISSION), CRITICAL in ABORT and FAILSAFE, UNINIT for a mode
-  this version does not know.
+- HEARTBEAT at 1 Hz as an ArduCopter (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA), so
+  that MAVProxy and QGroundControl name the modes: ``custom_mode`` is ArduCopter's mode
+  number for the fleet mode (:data:`COPTER_MODE_FOR`: DISARMED, ARMED, TAKEOFF, GOTO →
+  GUIDED; HOLD → LOITER; LAND, ABORT, FAILSAFE, LANDED → LAND; MISSION → AUTO);
+  ``base_mode`` = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, plus MAV_MODE_FLAG_SAFETY_ARMED in every
+  mode but DISARMED; ``system_status`` STANDBY on the ground (DISARMED, ARMED, LANDED),
+  ACTIVE flying (TAKEOFF, HOLD, GOTO, LAND, MISSION), CRITICAL in ABORT and FAILSAFE, UNINIT
+  for a mode this version does not know.
 - From the latest TELEMETRY, while it is younger than ``TELEMETRY_STALE_S``:
   ATTITUDE (rad; the telemetry has no body rates: sent as 0), LOCAL_POSITION_NED (the
   drone's home frame, m and m/s), SYS_STATUS (battery mV; remaining % or -1 when unknown;
@@ -36,9 +38,22 @@ Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
   DENIED at once); params 1–6 ignored.
 - MAV_CMD_NAV_LAND → fleet LAND (land where it is: the location params are ignored).
 - MAV_CMD_COMPONENT_ARM_DISARM → param1 1: ARM, 0: DISARM, anything else DENIED at once;
-  param2 (force) is ignored: the drone's own checks always apply.
+  param2 21196 (force) with a disarm is the emergency stop, fleet ABORT; a forced arm is an
+  ARM (the drone's own checks always apply). MAV_CMD_DO_FLIGHTTERMINATION param1 1 → ABORT.
+- MAV_CMD_DO_SET_MODE (and the SET_MODE message, answered by STATUSTEXT only) with
+  ArduCopter's custom modes: LAND → fleet LAND; LOITER, BRAKE, POSHOLD → a GOTO to where the
+  drone is (in the air; ACCEPTED at once on the ground); GUIDED → ACCEPTED at once (the
+  drones are always commanded from the ground); any other (RTL, AUTO, STABILIZE…)
+  UNSUPPORTED.
+- SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with a position → fleet GOTO (the
+  drone's home frame, as LOCAL_POSITION_NED); it has no COMMAND_ACK: a refusal is a STATUSTEXT.
+- MAV_CMD_REQUEST_MESSAGE for AUTOPILOT_VERSION (148) or HOME_POSITION (242),
+  MAV_CMD_GET_HOME_POSITION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES → the message, then
+  ACCEPTED (HOME_POSITION: TEMPORARILY_REJECTED while the drone has no home).
+- PARAM_REQUEST_LIST / PARAM_REQUEST_READ → one read-only PARAM_VALUE, SYSID_THISMAV (the
+  fleet protocol reads no drone parameters yet).
 - any other command → COMMAND_ACK MAV_RESULT_UNSUPPORTED at once; COMMAND_INT →
-  MAV_RESULT_COMMAND_LONG_ONLY for the three above, else UNSUPPORTED.
+  MAV_RESULT_COMMAND_LONG_ONLY for the commands above, else UNSUPPORTED.
 
 The COMMAND_ACK (from system N, to the requester's system and component) comes after the
 drone's own ACK (the fleet retries until then, up to ``command_timeout``):
@@ -163,9 +178,33 @@ _SUPPORTED = frozenset(
         mavlink2.MAV_CMD_NAV_TAKEOFF,
         mavlink2.MAV_CMD_NAV_LAND,
         mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+        mavlink2.MAV_CMD_DO_SET_MODE,
+        mavlink2.MAV_CMD_DO_FLIGHTTERMINATION,
+        mavlink2.MAV_CMD_REQUEST_MESSAGE,
+        mavlink2.MAV_CMD_GET_HOME_POSITION,
+        mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
     }
 )
 _TEMPORARY = frozenset({fp.BUSY, fp.NO_GNSS_FIX, fp.STALE_COMMAND})
+
+# ArduCopter's mode numbers (ArduCopter/mode.h; pymavlink mavutil.mode_mapping_acm)
+COPTER_AUTO, COPTER_GUIDED, COPTER_LOITER, COPTER_RTL, COPTER_LAND = 3, 4, 5, 6, 9
+COPTER_POSHOLD, COPTER_BRAKE = 16, 17
+COPTER_MODE_FOR = {  # fleet mode -> the ArduCopter mode a ground station shows
+    0: COPTER_GUIDED,  # DISARMED: commanded from the ground, as a GUIDED copter
+    1: COPTER_GUIDED,  # ARMED
+    2: COPTER_GUIDED,  # TAKEOFF: ArduCopter takes off in GUIDED
+    3: COPTER_LOITER,  # HOLD: holds its position
+    4: COPTER_GUIDED,  # GOTO
+    5: COPTER_LAND,  # LAND
+    6: COPTER_LAND,  # ABORT: an emergency landing (system_status CRITICAL)
+    7: COPTER_LAND,  # FAILSAFE: hold, then land, as ArduCopter's GCS failsafe set to LAND
+    8: COPTER_AUTO,  # MISSION
+    9: COPTER_LAND,  # LANDED: ArduCopter stays in LAND until disarmed
+}
+_HOLD_MODES = frozenset({COPTER_LOITER, COPTER_BRAKE, COPTER_POSHOLD})
+FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (ArduPilot)
+_AIRBORNE = frozenset({2, 3, 4, 8})  # TAKEOFF, HOLD, GOTO, MISSION: can be told to hold
 
 _S = mavlink2
 _FC_SENSORS = (
@@ -259,6 +298,13 @@ def ned_to_geodetic(
 # -- what each system sends -----------------------------------------------------------------
 
 
+def copter_mode_for(mode: int | None) -> int:
+    """ArduCopter's mode number for a fleet mode (:data:`COPTER_MODE_FOR`; GUIDED when
+    unknown), so that MAVProxy and QGroundControl name it (pymavlink's
+    ``mavutil.mode_mapping_acm``)."""
+    return COPTER_MODE_FOR.get(mode, COPTER_GUIDED) if mode is not None else COPTER_GUIDED
+
+
 def heartbeat_for(mode: int | None) -> mav.MAVLinkMessage:
     """The HEARTBEAT of a drone in fleet mode ``mode`` (see the module doc)."""
     if mode is None or mode not in fp.MODE_NAMES:
@@ -272,9 +318,9 @@ def heartbeat_for(mode: int | None) -> mav.MAVLinkMessage:
         status, armed = mavlink2.MAV_STATE_CRITICAL, True
     return mav.heartbeat(
         type=mavlink2.MAV_TYPE_QUADROTOR,
-        autopilot=mavlink2.MAV_AUTOPILOT_GENERIC,
+        autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
         base_mode=_CUSTOM_FLAG | (_ARMED_FLAG if armed else 0),
-        custom_mode=0 if mode is None else mode,
+        custom_mode=copter_mode_for(mode),
         system_status=status,
     )
 
@@ -365,9 +411,12 @@ def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage
 # -- commands -------------------------------------------------------------------------------
 
 
-def fleet_command_for(command: int, params: Sequence[float]) -> fp.Command | int:
+def fleet_command_for(
+    command: int, params: Sequence[float], drone: DroneState | None = None
+) -> fp.Command | int:
     """The fleet command for a COMMAND_LONG (``command`` a MAV_CMD, ``params`` its seven
-    parameters), or the MAV_RESULT to answer at once (UNSUPPORTED, DENIED)."""
+    parameters) to ``drone``, or the MAV_RESULT to answer at once (ACCEPTED for a mode the
+    drone is in already, UNSUPPORTED, DENIED, TEMPORARILY_REJECTED)."""
     p = [float(x) for x in params] + [0.0] * (7 - len(params))
     if command == mavlink2.MAV_CMD_NAV_TAKEOFF:
         alt = p[6]
@@ -381,10 +430,36 @@ def fleet_command_for(command: int, params: Sequence[float]) -> fp.Command | int
         return fp.Command.land()
     if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
         if p[0] == 1.0:
-            return fp.Command.arm()
+            return fp.Command.arm()  # forced or not: the drone's own checks apply
         if p[0] == 0.0:
-            return fp.Command.disarm()
+            # a forced disarm is the emergency stop: ABORT (cuts the motors near the ground)
+            return fp.Command.abort() if p[1] == FORCE_DISARM_MAGIC else fp.Command.disarm()
         return mavlink2.MAV_RESULT_DENIED
+    if command == mavlink2.MAV_CMD_DO_FLIGHTTERMINATION:
+        return fp.Command.abort() if p[0] >= 0.5 else mavlink2.MAV_RESULT_DENIED
+    if command == mavlink2.MAV_CMD_DO_SET_MODE:
+        return _set_mode(int(p[0]), int(p[1]), drone)
+    return mavlink2.MAV_RESULT_UNSUPPORTED
+
+
+def _set_mode(base_mode: int, custom_mode: int, drone: DroneState | None) -> fp.Command | int:
+    """DO_SET_MODE (and SET_MODE) with an ArduCopter custom mode: LAND lands, LOITER, BRAKE
+    and POSHOLD hold where the drone is (a GOTO to its position), GUIDED is what the drones
+    always are; any other mode is UNSUPPORTED."""
+    if not base_mode & _CUSTOM_FLAG:
+        return mavlink2.MAV_RESULT_DENIED
+    if custom_mode == COPTER_LAND:
+        return fp.Command.land()
+    if custom_mode == COPTER_GUIDED:
+        return mavlink2.MAV_RESULT_ACCEPTED
+    if custom_mode in _HOLD_MODES:
+        if drone is None or drone.mode not in _AIRBORNE:
+            return mavlink2.MAV_RESULT_ACCEPTED  # on the ground nothing moves
+        position = drone.position_ned_m
+        if position is None:
+            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+        n, e, d = (round(v * 1000) for v in position)
+        return fp.Command.goto(n, e, d)
     return mavlink2.MAV_RESULT_UNSUPPORTED
 
 
@@ -410,6 +485,73 @@ class _Request:
     params_key: bytes  # the float32 bits of the seven params (NaN-safe equality)
     drone: int
     handle: CommandHandle
+    ack: bool = True  # answer with COMMAND_ACK (SET_MODE, SET_POSITION_TARGET_*: none)
+
+
+_HANDLED = frozenset({"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "PARAM_REQUEST_LIST",
+                      "PARAM_REQUEST_READ", "SET_POSITION_TARGET_LOCAL_NED"})  # fmt: skip
+_REQUESTS = frozenset({mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_GET_HOME_POSITION,
+                       mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})  # fmt: skip
+# SET_POSITION_TARGET_LOCAL_NED type_mask: ignore x, y, z (bits 0-2) / everything else
+_POSITION_IGNORED = 0b111
+PARAMS_PRESENTED = ("SYSID_THISMAV",)  # read-only: the fleet protocol reads no parameters
+
+
+def _param_value(drone: int) -> mav.MAVLinkMessage:
+    """The one parameter a system presents: its MAVLink system id (read-only)."""
+    return mav.make_message(
+        "PARAM_VALUE",
+        param_id="SYSID_THISMAV",
+        param_value=float(drone),
+        param_type=mavlink2.MAV_PARAM_TYPE_INT32,
+        param_count=len(PARAMS_PRESENTED),
+        param_index=0,
+    )
+
+
+def autopilot_version(drone: int) -> mav.MAVLinkMessage:
+    """AUTOPILOT_VERSION: the fleet firmware's version, capabilities of what the gateway
+    maps (MAVLink 2, COMMAND_INT refused, SET_POSITION_TARGET_LOCAL_NED)."""
+    caps = (
+        mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+        | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    )
+    return mav.make_message(
+        "AUTOPILOT_VERSION",
+        capabilities=caps,
+        flight_sw_version=0,
+        middleware_sw_version=0,
+        os_sw_version=0,
+        board_version=0,
+        flight_custom_version=b"corequad",
+        middleware_custom_version=b"\0" * 8,
+        os_custom_version=b"\0" * 8,
+        vendor_id=0,
+        product_id=0,
+        uid=drone,
+    )
+
+
+def home_position(drone: DroneState) -> mav.MAVLinkMessage | None:
+    """HOME_POSITION from the drone's heartbeat home (None while it has none)."""
+    home = drone.home
+    if home is None:
+        return None
+    lat, lon, alt = home
+    return mav.make_message(
+        "HOME_POSITION",
+        latitude=round(lat * 1e7),
+        longitude=round(lon * 1e7),
+        altitude=round(alt * 1000),
+        x=0.0,
+        y=0.0,
+        z=0.0,
+        q=[1.0, 0.0, 0.0, 0.0],
+        approach_x=0.0,
+        approach_y=0.0,
+        approach_z=0.0,
+    )
 
 
 # -- transport and log ---------------------------------------------------------------------
@@ -788,9 +930,9 @@ class MavlinkGateway:
             self.ignored += 1  # our own traffic come back (or a GCS with a drone's id)
             return
         name = msg.get_type()
-        if name not in ("COMMAND_LONG", "COMMAND_INT"):
+        if name not in _HANDLED:
             return
-        if msg.target_component not in (0, COMPONENT_ID):
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT_ID):
             return  # a component these systems do not have
         if msg.target_system == 0:
             drones = self.fleet.known()
@@ -800,6 +942,17 @@ class MavlinkGateway:
             self.unknown_target += 1
             return  # no such system here: nobody answers
         if not drones:
+            return
+        if name in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ"):
+            for drone in drones:
+                self._send(drone, _param_value(drone), now)
+            return
+        if name == "SET_MODE":  # the older message; pymavlink and MAVProxy send DO_SET_MODE
+            params = [msg.base_mode, msg.custom_mode, 0, 0, 0, 0, 0]
+            self._start(drones, src, mavlink2.MAV_CMD_DO_SET_MODE, params, now, ack=False)
+            return
+        if name == "SET_POSITION_TARGET_LOCAL_NED":
+            self._position_target(msg, drones, src, now)
             return
         command = msg.command
         if name == "COMMAND_INT":
@@ -812,14 +965,55 @@ class MavlinkGateway:
                 self._ack(drone, src, command, result, 0, now)
             return
         params = [getattr(msg, f"param{i}") for i in range(1, 8)]
-        params_key = struct.pack("<7f", *params)
-        cmd = fleet_command_for(command, params)
-        if isinstance(cmd, int):
+        if command in _REQUESTS:
             for drone in drones:
-                self._ack(drone, src, command, cmd, 0, now)
+                self._ack(drone, src, command, self._answer_request(drone, command, params, now),
+                          0, now)  # fmt: skip
+            return
+        self._start(drones, src, command, params, now)
+
+    def _start(
+        self,
+        drones: list[int],
+        src: tuple[int, int],
+        command: int,
+        params: Sequence[float],
+        now: float,
+        *,
+        ack: bool = True,
+    ) -> None:
+        """Start the fleet command of a MAV_CMD to each drone (answered later by
+        :meth:`_resolve`), or answer it at once; drones given the same fleet command share
+        one tracked command. ``ack``: answer with COMMAND_ACK (not for SET_MODE and
+        SET_POSITION_TARGET_*, which have none: a refusal is a STATUSTEXT)."""
+        params_key = struct.pack("<7f", *[float(p) for p in params])
+        groups: dict[tuple[Any, ...], tuple[fp.Command, list[int]]] = {}
+        for drone in drones:
+            cmd = fleet_command_for(command, params, self.fleet.drones.get(drone))
+            if isinstance(cmd, int):
+                if ack:
+                    self._ack(drone, src, command, cmd, 0, now)
                 if cmd == mavlink2.MAV_RESULT_DENIED:
                     self._statustext(drone, f"{_cmd_name(command)}: invalid parameters", now)
-            return
+                elif cmd == mavlink2.MAV_RESULT_UNSUPPORTED and not ack:
+                    self._statustext(drone, f"{_cmd_name(command)}: not supported", now)
+                continue
+            key = (cmd.command, tuple(sorted(cmd.params.items())))
+            groups.setdefault(key, (cmd, []))[1].append(drone)
+        for cmd, group in groups.values():
+            self._track(cmd, group, src, command, params_key, now, ack=ack)
+
+    def _track(
+        self,
+        cmd: fp.Command,
+        drones: list[int],
+        src: tuple[int, int],
+        command: int,
+        params_key: bytes,
+        now: float,
+        *,
+        ack: bool = True,
+    ) -> None:
         fresh = []
         for drone in drones:
             if any(
@@ -836,7 +1030,7 @@ class MavlinkGateway:
             return
         handle = self.gs.command(cmd, fresh, timeout=self.command_timeout)
         for drone in fresh:
-            self.pending.append(_Request(src, command, params_key, drone, handle))
+            self.pending.append(_Request(src, command, params_key, drone, handle, ack))
         self._note(
             f"MAVLink {_cmd_name(command)} from {src[0]}:{src[1]} to {_ids(fresh)}",
             "mavlink_command",
@@ -872,7 +1066,8 @@ class MavlinkGateway:
                 continue  # the newer request for the same MAV_CMD will answer
             code = mav_result_for(result)
             fleet_code = result.result if result.status == ACKED else 0
-            self._ack(request.drone, request.requester, request.command, code, fleet_code, now)
+            if request.ack:
+                self._ack(request.drone, request.requester, request.command, code, fleet_code, now)
             name = _cmd_name(request.command)
             if code != mavlink2.MAV_RESULT_ACCEPTED:
                 self._statustext(request.drone, f"{name} {_why(result)}", now)
@@ -887,6 +1082,40 @@ class MavlinkGateway:
                 status=result.status,
                 result=result.result_name,
             )
+
+    def _answer_request(self, drone: int, command: int, params: Sequence[float], now: float) -> int:
+        """REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION), GET_HOME_POSITION and
+        REQUEST_AUTOPILOT_CAPABILITIES: the message, then the MAV_RESULT to acknowledge."""
+        wanted = int(params[0]) if command == mavlink2.MAV_CMD_REQUEST_MESSAGE else None
+        if command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or wanted == 148:
+            self._send(drone, autopilot_version(drone), now)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        if command == mavlink2.MAV_CMD_GET_HOME_POSITION or wanted == 242:
+            msg = home_position(self.fleet.drones[drone])
+            if msg is None:
+                return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED  # no home yet
+            self._send(drone, msg, now)
+            return mavlink2.MAV_RESULT_ACCEPTED
+        return mavlink2.MAV_RESULT_UNSUPPORTED
+
+    def _position_target(
+        self, msg: mav.MAVLinkMessage, drones: list[int], src: tuple[int, int], now: float
+    ) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with a position: GOTO (the
+        drone's home frame, which is LOCAL_POSITION_NED's). No COMMAND_ACK exists for it;
+        a refusal comes as a STATUSTEXT."""
+        local = msg.coordinate_frame == mavlink2.MAV_FRAME_LOCAL_NED
+        if not local or msg.type_mask & _POSITION_IGNORED:
+            for drone in drones:
+                text = "SET_POSITION_TARGET_LOCAL_NED: only a LOCAL_NED position is supported"
+                self._statustext(drone, text, now)
+            return
+        values = (msg.x, msg.y, msg.z)
+        if not all(math.isfinite(v) and abs(v) < 1e6 for v in values):
+            return
+        cmd = fp.Command.goto(*(round(v * 1000) for v in values))
+        key = struct.pack("<3f", *values) + b"\0" * 16
+        self._track(cmd, drones, src, mavlink2.MAV_CMD_NAV_WAYPOINT, key, now, ack=False)
 
     def _ack(
         self,

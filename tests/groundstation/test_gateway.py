@@ -27,7 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from groundstation import gateway as gw
-from groundstation.fleet import ACKED, NO_ANSWER, SUPERSEDED, DroneResult, Fleet
+from groundstation.fleet import ACKED, NO_ANSWER, SUPERSEDED, DroneResult, DroneState, Fleet
 from groundstation.link import GroundStation, RelayLink
 from groundstation.log import FleetLog, read_log
 from protocol import fleet as fp
@@ -408,25 +408,28 @@ def test_ned_to_geodetic_degree_lengths_and_edges():
 
 
 @pytest.mark.parametrize(
-    ("mode", "armed", "status"),
+    ("mode", "armed", "status", "shown"),
     [
-        (0, False, mavlink2.MAV_STATE_STANDBY),  # DISARMED
-        (1, True, mavlink2.MAV_STATE_STANDBY),  # ARMED
-        (9, True, mavlink2.MAV_STATE_STANDBY),  # LANDED (armed, motors cut)
-        (2, True, mavlink2.MAV_STATE_ACTIVE),  # TAKEOFF
-        (3, True, mavlink2.MAV_STATE_ACTIVE),  # HOLD
-        (5, True, mavlink2.MAV_STATE_ACTIVE),  # LAND
-        (8, True, mavlink2.MAV_STATE_ACTIVE),  # MISSION
-        (6, True, mavlink2.MAV_STATE_CRITICAL),  # ABORT
-        (7, True, mavlink2.MAV_STATE_CRITICAL),  # FAILSAFE
-        (42, False, mavlink2.MAV_STATE_UNINIT),  # a mode this version does not know
+        (0, False, mavlink2.MAV_STATE_STANDBY, "GUIDED"),  # DISARMED
+        (1, True, mavlink2.MAV_STATE_STANDBY, "GUIDED"),  # ARMED
+        (9, True, mavlink2.MAV_STATE_STANDBY, "LAND"),  # LANDED (armed, motors cut)
+        (2, True, mavlink2.MAV_STATE_ACTIVE, "GUIDED"),  # TAKEOFF
+        (3, True, mavlink2.MAV_STATE_ACTIVE, "LOITER"),  # HOLD
+        (4, True, mavlink2.MAV_STATE_ACTIVE, "GUIDED"),  # GOTO
+        (5, True, mavlink2.MAV_STATE_ACTIVE, "LAND"),  # LAND
+        (8, True, mavlink2.MAV_STATE_ACTIVE, "AUTO"),  # MISSION
+        (6, True, mavlink2.MAV_STATE_CRITICAL, "LAND"),  # ABORT
+        (7, True, mavlink2.MAV_STATE_CRITICAL, "LAND"),  # FAILSAFE
+        (42, False, mavlink2.MAV_STATE_UNINIT, "GUIDED"),  # a mode this version does not know
     ],
 )
-def test_heartbeat_for_each_mode(mode, armed, status):
+def test_heartbeat_for_each_mode(mode, armed, status, shown):
+    """An ArduCopter, so that ground stations name the modes: the name is what pymavlink's
+    mode_string_v10 (which MAVProxy uses) makes of the heartbeat."""
     hb = gw.heartbeat_for(mode)
     assert hb.type == mavlink2.MAV_TYPE_QUADROTOR
-    assert hb.autopilot == mavlink2.MAV_AUTOPILOT_GENERIC
-    assert hb.custom_mode == mode and hb.system_status == status
+    assert hb.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert mavutil.mode_string_v10(hb) == shown and hb.system_status == status
     assert bool(hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED) is armed
     assert hb.base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
@@ -445,8 +448,45 @@ def test_fleet_command_for_each_mav_cmd():
     assert gw.fleet_command_for(arm, [1, 21196]) == fp.Command.arm()  # force: drone decides
     assert gw.fleet_command_for(arm, [0]) == fp.Command.disarm()
     assert gw.fleet_command_for(arm, [0.5]) == denied
-    for other in (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_DO_SET_MODE, 31999):
+    assert gw.fleet_command_for(arm, [0, gw.FORCE_DISARM_MAGIC]) == fp.Command.abort()
+    term = mavlink2.MAV_CMD_DO_FLIGHTTERMINATION
+    assert gw.fleet_command_for(term, [1]) == fp.Command.abort()
+    assert gw.fleet_command_for(term, [0]) == denied
+    for other in (mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH, 31999):
         assert gw.fleet_command_for(other, []) == unsupported
+
+
+def _telemetry(**kw) -> fp.Telemetry:
+    fields = dict(
+        mode=4, gnss_fix=3, satellites=10, battery_percent=80, battery_mv=7900, north_mm=0,
+        east_mm=0, down_mm=0, vn_mm_s=0, ve_mm_s=0, vd_mm_s=0, roll_cdeg=0, pitch_cdeg=0,
+        yaw_cdeg=0, health=0, rssi_dbm=-50, link_quality=100, ground_age_ms=50, uptime_ms=1000,
+    )  # fmt: skip
+    fields.update(kw)
+    return fp.Telemetry(**fields)
+
+
+def test_set_mode_maps_arducopters_modes():
+    set_mode, custom = mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    accepted = mavlink2.MAV_RESULT_ACCEPTED
+    mode = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+    assert gw.fleet_command_for(set_mode, [custom, mode["LAND"]]) == fp.Command.land()
+    assert gw.fleet_command_for(set_mode, [custom, mode["GUIDED"]]) == accepted
+    assert gw.fleet_command_for(set_mode, [0, mode["LAND"]]) == mavlink2.MAV_RESULT_DENIED
+    assert gw.fleet_command_for(set_mode, [custom, mode["RTL"]]) == mavlink2.MAV_RESULT_UNSUPPORTED
+    flying = DroneState(1, 0.0)
+    flying.mode = 4  # GOTO
+    assert gw.fleet_command_for(set_mode, [custom, mode["LOITER"]], flying) == (
+        mavlink2.MAV_RESULT_TEMPORARILY_REJECTED  # no telemetry: where is "here"?
+    )
+    flying.telemetry = _telemetry(north_mm=1250, east_mm=-400, down_mm=-3000)
+    for hold in ("LOITER", "BRAKE", "POSHOLD"):
+        assert gw.fleet_command_for(set_mode, [custom, mode[hold]], flying) == fp.Command.goto(
+            1250, -400, -3000
+        )
+    on_ground = DroneState(2, 0.0)
+    on_ground.mode = 1
+    assert gw.fleet_command_for(set_mode, [custom, mode["BRAKE"]], on_ground) == accepted
 
 
 def _result(status, result=None) -> DroneResult:
@@ -504,7 +544,7 @@ def test_tlog_writer_uses_mavutil_framing(tmp_path):
     path = tmp_path / "x.tlog"
     tlog = gw.TlogWriter(path)
     codec = gw.mav.MavlinkCodec(1, 1)
-    frame = codec.encode(gw.heartbeat_for(3))
+    frame = codec.encode(gw.heartbeat_for(3))  # HOLD: ArduCopter's LOITER (5)
     tlog.write(frame, 1_700_000_000.123457)
     tlog.close()
     data = path.read_bytes()
@@ -513,7 +553,7 @@ def test_tlog_writer_uses_mavutil_framing(tmp_path):
     assert usec == 1_700_000_000_123_456 and usec & 3 == 0  # link id 0 in the low bits
     replay = mavutil.mavlink_connection(str(path))
     msg = replay.recv_match(type="HEARTBEAT")
-    assert msg.custom_mode == 3 and msg._timestamp == pytest.approx(1_700_000_000.123456)
+    assert msg.custom_mode == 5 and msg._timestamp == pytest.approx(1_700_000_000.123456)
     replay.close()
 
 
@@ -549,8 +589,8 @@ def test_every_drone_is_its_own_mavlink_system_and_moves(tmp_path):
         assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
         hb = next(m for m in msgs if m.get_type() == "HEARTBEAT")
         assert hb.type == mavlink2.MAV_TYPE_QUADROTOR
-        assert hb.autopilot == mavlink2.MAV_AUTOPILOT_GENERIC
-        assert hb.custom_mode == drone.mode
+        assert hb.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+        assert hb.custom_mode == gw.copter_mode_for(drone.mode)
         assert hb.system_status == gw.heartbeat_for(drone.mode).system_status
         lat0, lon0, alt0 = home_of(drone.id)
         positions = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
@@ -600,7 +640,7 @@ def test_commands_get_their_ack_after_the_drones_own(tmp_path):
         mark, started = len(client.messages), time.monotonic()
         for system in (1, 2, 3):
             client.command_long(system, takeoff, [0] * 6 + [3.5])
-        client.command_long(1, mavlink2.MAV_CMD_REQUEST_MESSAGE, [148])
+        client.command_long(1, mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH, [])  # no RTL here
         client.command_long(42, takeoff, [0] * 6 + [3.5])  # no such system
         client.pump(0.3)
         client.command_long(3, takeoff, [0] * 6 + [3.5], confirmation=1)  # the GCS resends
@@ -625,7 +665,7 @@ def test_commands_get_their_ack_after_the_drones_own(tmp_path):
         assert len(drones[2].heard) >= 2  # the fleet retried
         assert len({p.payload.params["altitude_mm"] for p in drones[2].heard}) == 1
         assert gateway.duplicates == 1
-        (unsupported,) = acks(window, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE)
+        (unsupported,) = acks(window, 1, mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH)
         assert unsupported.result == mavlink2.MAV_RESULT_UNSUPPORTED
         assert arrival[id(unsupported)] < arrival[id(failed)]  # at once, not at a deadline
         assert not acks(window, 42) and gateway.unknown_target == 1
@@ -633,18 +673,21 @@ def test_commands_get_their_ack_after_the_drones_own(tmp_path):
 
         # arm/disarm: the ACK follows the drone's, and the heartbeat follows its mode
         drones[1].mode = 0
-        client.wait_for(lambda ms: any(m.custom_mode == 0 for m in of(ms, "HEARTBEAT", 2)), 2.0)
+        disarmed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        client.wait_for(
+            lambda ms: any(not m.base_mode & disarmed for m in of(ms, "HEARTBEAT", 2)), 2.0
+        )
         client.command_long(2, arm, [1])
         got = client.wait_for(lambda ms: acks(ms, 2, arm), 2.0)
         assert acks(got, 2, arm)[0].result == mavlink2.MAV_RESULT_ACCEPTED
         hb = of(client.wait_for(lambda ms: of(ms, "HEARTBEAT", 2), 2.0), "HEARTBEAT", 2)[-1]
-        assert hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 1
+        assert hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4
         client.command_long(2, arm, [0])
         got = client.wait_for(lambda ms: acks(ms, 2, arm), 2.0)
         assert acks(got, 2, arm)[0].result == mavlink2.MAV_RESULT_ACCEPTED
         assert [c.command for c in drones[1].executed] == [fp.ARM, fp.DISARM]
         hb = of(client.wait_for(lambda ms: of(ms, "HEARTBEAT", 2), 2.0), "HEARTBEAT", 2)[-1]
-        assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0
+        assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4
         client.command_long(2, arm, [0.5])  # neither arm nor disarm
         got = client.wait_for(lambda ms: acks(ms, 2, arm), 1.0)
         assert acks(got, 2, arm)[0].result == mavlink2.MAV_RESULT_DENIED
@@ -821,3 +864,50 @@ def test_run_from_args_failures_are_one_line(tmp_path, monkeypatch, capsys):
     assert err[-1].startswith("corequad-gs gateway: error: cannot open tlog adir")
     assert not (tmp_path / gw.DEFAULT_TLOG_PATH).exists()
     assert read_log(tmp_path / "corequad-fleet.jsonl")[-1]["exit"] == 1
+
+
+def test_arducopter_style_modes_commands_and_requests(tmp_path):
+    """What MAVProxy and QGroundControl send an ArduCopter: DO_SET_MODE (LAND, LOITER,
+    GUIDED), a forced disarm (the emergency stop), SET_POSITION_TARGET_LOCAL_NED (goto),
+    REQUEST_MESSAGE AUTOPILOT_VERSION / HOME_POSITION and the parameter list."""
+    key = fp.FleetKey.insecure()
+    drones = [FakeDrone(1, key, mode=3), FakeDrone(2, key, mode=3), FakeDrone(3, key, mode=3)]
+    set_mode, custom = mavlink2.MAV_CMD_DO_SET_MODE, mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    mode = {name: num for num, name in mavutil.mode_mapping_acm.items()}
+    arm = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+    with running(drones, tmp_path, command_timeout=2.0) as (_gateway, client, _):
+        client.wait_systems([1, 2, 3])
+        client.wait_for(lambda ms: {1, 2, 3} <= systems(of(ms, "LOCAL_POSITION_NED")), 3.0)
+        mark = len(client.messages)
+        client.command_long(1, set_mode, [custom, mode["LAND"]])
+        client.command_long(2, set_mode, [custom, mode["LOITER"]])
+        client.command_long(3, arm, [0, gw.FORCE_DISARM_MAGIC])
+        client.command_long(1, mavlink2.MAV_CMD_REQUEST_MESSAGE, [148])  # AUTOPILOT_VERSION
+        client.command_long(2, mavlink2.MAV_CMD_REQUEST_MESSAGE, [242])  # HOME_POSITION
+        client.conn.mav.param_request_list_send(1, 1)
+        got = client.wait_for(
+            lambda ms: len(acks(ms)) >= 5 and of(ms, "PARAM_VALUE", 1), 5.0, since=mark
+        )
+        by = {(m.get_srcSystem(), m.command): m.result for m in acks(got)}
+        accepted = mavlink2.MAV_RESULT_ACCEPTED
+        assert by[(1, set_mode)] == by[(2, set_mode)] == by[(3, arm)] == accepted
+        assert by[(1, mavlink2.MAV_CMD_REQUEST_MESSAGE)] == accepted
+        assert by[(2, mavlink2.MAV_CMD_REQUEST_MESSAGE)] == accepted
+        assert drones[0].executed == [fp.Command.land()]
+        (hold,) = drones[1].executed  # LOITER: a GOTO to where it was
+        assert hold.command == fp.GOTO and hold.params["down_mm"] == -1500
+        assert drones[2].executed == [fp.Command.abort()]  # forced disarm = emergency stop
+        (version,) = of(got, "AUTOPILOT_VERSION", 1)
+        assert version.capabilities & mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        (home,) = of(got, "HOME_POSITION", 2)
+        assert (home.latitude, home.longitude, home.altitude) == home_of(2)
+        (param,) = of(got, "PARAM_VALUE", 1)
+        assert param.param_id == "SYSID_THISMAV" and param.param_value == 1.0
+        assert param.param_count == 1
+        # a goto as QGroundControl's "go here" in the local frame: no COMMAND_ACK exists
+        client.conn.mav.set_position_target_local_ned_send(
+            0, 2, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, 5.0, -2.0, -3.0,
+            0, 0, 0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        client.wait_for(lambda ms: len(drones[1].executed) == 2, 3.0)
+        assert drones[1].executed[-1] == fp.Command.goto(5000, -2000, -3000)
