@@ -22,6 +22,7 @@ What each system sends (``rate_hz``, default 5 Hz, for all but HEARTBEAT):
   ACTIVE flying (TAKEOFF, HOLD, GOTO, LAND, MISSION), CRITICAL in ABORT and FAILSAFE, UNINIT
   for a mode this version does not know.
 - From the latest TELEMETRY, while it is younger than ``TELEMETRY_STALE_S``:
+  EXTENDED_SYS_STATE (the landed state of its mode, :data:`LANDED_STATE`),
   ATTITUDE (rad; the telemetry has no body rates: sent as 0), LOCAL_POSITION_NED (the
   drone's home frame, m and m/s), SYS_STATUS (battery mV; remaining % or -1 when unknown;
   current -1; sensor bitmaps from the health flags, :data:`HEALTH_SENSORS`;
@@ -203,6 +204,18 @@ COPTER_MODE_FOR = {  # fleet mode -> the ArduCopter mode a ground station shows
     9: COPTER_LAND,  # LANDED: ArduCopter stays in LAND until disarmed
 }
 _HOLD_MODES = frozenset({COPTER_LOITER, COPTER_BRAKE, COPTER_POSHOLD})
+LANDED_STATE = {  # fleet mode -> EXTENDED_SYS_STATE.landed_state
+    0: mavlink2.MAV_LANDED_STATE_ON_GROUND,
+    1: mavlink2.MAV_LANDED_STATE_ON_GROUND,
+    9: mavlink2.MAV_LANDED_STATE_ON_GROUND,
+    2: mavlink2.MAV_LANDED_STATE_TAKEOFF,
+    3: mavlink2.MAV_LANDED_STATE_IN_AIR,
+    4: mavlink2.MAV_LANDED_STATE_IN_AIR,
+    8: mavlink2.MAV_LANDED_STATE_IN_AIR,
+    7: mavlink2.MAV_LANDED_STATE_IN_AIR,  # FAILSAFE: holding, then landing
+    5: mavlink2.MAV_LANDED_STATE_LANDING,
+    6: mavlink2.MAV_LANDED_STATE_LANDING,
+}
 FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (ArduPilot)
 _AIRBORNE = frozenset({2, 3, 4, 8})  # TAKEOFF, HOLD, GOTO, MISSION: can be told to hold
 
@@ -326,7 +339,7 @@ def heartbeat_for(mode: int | None) -> mav.MAVLinkMessage:
 
 
 def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage]:
-    """ATTITUDE, LOCAL_POSITION_NED, SYS_STATUS, GPS_RAW_INT and (with a home)
+    """ATTITUDE, LOCAL_POSITION_NED, SYS_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE and (with a home)
     GLOBAL_POSITION_INT from the drone's latest TELEMETRY; [] without one. ``now``: the
     fleet clock (for the link quality)."""
     t = drone.telemetry
@@ -389,6 +402,13 @@ def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage
             vel=min(round(speed_cm_s), mav.UINT16_MAX - 1),
             cog=cog,
             satellites_visible=t.satellites,
+        )
+    )
+    out.append(
+        mav.make_message(
+            "EXTENDED_SYS_STATE",
+            vtol_state=mavlink2.MAV_VTOL_STATE_UNDEFINED,
+            landed_state=LANDED_STATE.get(t.mode, mavlink2.MAV_LANDED_STATE_UNDEFINED),
         )
     )
     if position is not None:

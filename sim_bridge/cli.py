@@ -789,8 +789,8 @@ def _sil_fleet(args: argparse.Namespace) -> int:
         sim = FleetSil(config, announce=lambda line: print(line, flush=True))
     except (OSError, ValueError) as exc:
         raise JobError(str(exc)) from None
-    print(f"{args.fleet} drones on the ground, ids 1..{args.fleet}, in real time; Ctrl-C ends",
-          flush=True)  # fmt: skip
+    print(f"{args.fleet} drones on the ground, ids 1..{args.fleet}, paced to real time (a "
+          "warning says so while this machine falls behind); Ctrl-C ends", flush=True)  # fmt: skip
     try:
         sim.run(args.duration)
     except KeyboardInterrupt:

@@ -32,7 +32,7 @@ from sim_bridge.devices.rig import SensorRig
 from sim_bridge.fc.virtual_f411 import VirtualFc
 from sim_bridge.links import open_link
 from sim_bridge.links.air import Air
-from sim_bridge.runs.pacing import Pacer
+from sim_bridge.runs.pacing import LagWatch, Pacer
 from sim_bridge.runs.sil import TUMBLE_PITCH_RAD
 from sim_bridge.world.clock import SimClock
 from sim_bridge.world.contact import ContactModel, Plane
@@ -159,6 +159,9 @@ class FleetSil:
                                  position_fn=lambda: GROUND_POSITION), MemoryNvs())  # fmt: skip
         self.ticks = 0
         self.pacer = Pacer(TICK_US, spin_us=config.spin_us) if config.realtime else None
+        self.lag = None  # warns while the fleet falls behind real time
+        if self.pacer is not None and announce is not None:
+            self.lag = LagWatch(announce, what=f"{config.drones} drones")
         self._stop = threading.Event()
         self.where = self._where()
         if announce is not None:
@@ -176,7 +179,9 @@ class FleetSil:
         """One 1 kHz tick of the whole fleet."""
         k = self.ticks
         if self.pacer is not None:
-            self.pacer.wait(k)
+            late = self.pacer.wait(k)
+            if self.lag is not None:
+                self.lag.update(k, late)
         now = k * TICK_US
         self.clock.set(now)
         self.air.pump()

@@ -10,11 +10,12 @@ for the jitter report; a tick that starts a whole period or more late is a misse
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["JitterReport", "Pacer"]
+__all__ = ["JitterReport", "LagWatch", "Pacer"]
 
 
 @dataclass(frozen=True)
@@ -85,3 +86,41 @@ class Pacer:
             int(np.count_nonzero(late >= self.period_ns / 1000.0)),
             float(late[-1]),
         )
+
+
+class LagWatch:
+    """Says, while it happens, that a real-time loop has fallen behind the wall clock.
+
+    ``update(k, late_ns)`` after each tick ``k`` (its lateness from :meth:`Pacer.wait`):
+    every ``every_ticks`` ticks, a lateness above ``threshold_s`` is announced with how far
+    behind the loop is, and once it has caught up again, that too. ``what`` names the loop in
+    the message (e.g. "12 drones")."""
+
+    def __init__(self, announce: Callable[[str], None], *, what: str,
+                 threshold_s: float = 0.1, every_ticks: int = 5000,
+                 tick_s: float = 1e-3) -> None:  # fmt: skip
+        self.announce = announce
+        self.what = what
+        self.threshold_ns = round(threshold_s * 1e9)
+        self.every_ticks = every_ticks
+        self.tick_s = tick_s
+        self.behind = False
+        self.worst_ns = 0
+        self.warnings = 0
+
+    def update(self, k: int, late_ns: int) -> None:
+        self.worst_ns = max(self.worst_ns, late_ns)
+        if k % self.every_ticks or k == 0:
+            return
+        sim_s = k * self.tick_s
+        if late_ns > self.threshold_ns:
+            self.behind = True
+            self.warnings += 1
+            self.announce(
+                f"warning: {self.what}: {late_ns / 1e9:.1f} s behind real time after "
+                f"{sim_s:.0f} s simulated (this machine cannot fly them in real time; the "
+                "ground station sees their clocks run slow)"
+            )
+        elif self.behind:
+            self.behind = False
+            self.announce(f"{self.what}: back in real time after {sim_s:.0f} s simulated")

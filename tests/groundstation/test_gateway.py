@@ -37,7 +37,8 @@ from protocol.espnow import BROADCAST_MAC
 RELAY_MAC = bytes.fromhex("246f28aa0000")
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink2.MAV_COMP_ID_MISSIONPLANNER
 SPEED_MM_S = 2000  # every fake drone flies north at 2 m/s
-STREAMS = ("ATTITUDE", "SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
+STREAMS = ("ATTITUDE", "SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED",
+           "EXTENDED_SYS_STATE")  # fmt: skip
 
 
 def home_of(drone_id: int) -> tuple[int, int, int]:
@@ -616,6 +617,15 @@ def test_every_drone_is_its_own_mavlink_system_and_moves(tmp_path):
         assert status.battery_remaining == (-1 if drone.battery_percent == 255 else 80)
         assert status.current_battery == -1
         assert status.onboard_control_sensors_health == status.onboard_control_sensors_present
+        landed = next(m for m in msgs if m.get_type() == "EXTENDED_SYS_STATE").landed_state
+        assert (
+            landed
+            == {
+                0: mavlink2.MAV_LANDED_STATE_ON_GROUND,  # DISARMED
+                3: mavlink2.MAV_LANDED_STATE_IN_AIR,  # HOLD
+                7: mavlink2.MAV_LANDED_STATE_IN_AIR,
+            }[drone.mode]
+        )  # FAILSAFE; fmt: skip
         gps = next(m for m in msgs if m.get_type() == "GPS_RAW_INT")
         assert gps.satellites_visible == 9 + drone.id and gps.vel == SPEED_MM_S // 10
         if drone.fix == 3:

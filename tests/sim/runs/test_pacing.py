@@ -58,3 +58,26 @@ def test_sleep_stops_short_of_the_deadline_and_spins_the_rest():
 def test_bad_periods_are_refused():
     with pytest.raises(ValueError, match="period"):
         Pacer(0)
+
+
+def test_the_lag_watch_warns_while_behind_and_says_when_caught_up():
+    """`sil --fleet 30` once printed "in real time" and missed 39,999 of 40,000 ticks with no
+    word while it ran: the watch says so every 5 s of simulated time."""
+    from sim_bridge.runs.pacing import LagWatch
+
+    said = []
+    watch = LagWatch(said.append, what="30 drones")
+    for k in range(1, 20_001):
+        late_ns = 0 if k < 5_000 else min(k - 5_000, 10_000) * 400_000  # up to 4 s behind
+        if k > 16_000:
+            late_ns = 0  # the load went away
+        watch.update(k, late_ns)
+    assert said[0] == (
+        "warning: 30 drones: 2.0 s behind real time after 10 s simulated (this machine cannot "
+        "fly them in real time; the ground station sees their clocks run slow)"
+    )
+    assert [line.split(":")[0] for line in said] == ["warning", "warning", "30 drones"]
+    assert "2.0 s behind real time after 10 s simulated" in said[0]
+    assert "4.0 s behind real time after 15 s simulated" in said[1]
+    assert said[2] == "30 drones: back in real time after 20 s simulated"
+    assert watch.warnings == 2 and watch.worst_ns == 4_000_000_000
