@@ -85,6 +85,10 @@ ABORT_KEY = "f1"  # an F-key: never typed by accident, not eaten by the Input or
 STEP_INTERVAL_S = 0.02  # GroundStation.step() from a timer
 REFRESH_INTERVAL_S = 0.25  # the drone table and the status line
 DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default  # the drone's own default
+LINK_TIMEOUT_S = PARAMS["cmd.link_timeout_ms"].default / 1000  # the drones' failsafe
+LINK_LOSS_LAND_S = PARAMS["cmd.link_loss_land_ms"].default / 1000
+QUIT_CONFIRM_S = 5.0  # a second quit within this long quits with drones in the air
+_IN_THE_AIR = frozenset({2, 3, 4, 5, 6, 7, 8})  # TAKEOFF … MISSION (protocol.fleet.MODE_NAMES)
 MAX_LOG_LINES = 2000  # lines kept in the log pane (the fleet log keeps everything)
 MAX_HISTORY = 500
 
@@ -135,7 +139,11 @@ _SPECS: dict[str, _Spec] = {
     "status": _Spec("status [DRONES]", "print each drone's state here", "filter"),
     "clear": _Spec("clear", "clear this pane", "none"),
     "help": _Spec("help [COMMAND]", "list the commands", "none"),
-    "quit": _Spec("quit", "leave the console (the drones keep their last command)", "none"),
+    "quit": _Spec(
+        "quit",
+        "leave the console: drones in the air then fail safe (hold, then land); asks first",
+        "none",
+    ),
 }
 COMMAND_NAMES: tuple[str, ...] = tuple(_SPECS)
 _ALIASES = {"exit": "quit", "?": "help"}
@@ -485,6 +493,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
         self.refresh_interval = refresh_interval
         self.messages: list[tuple[str, str]] = []
         self._tracked: list[CommandHandle] = []  # for one summary line each when done
+        self._quit_asked: float | None = None  # when quit was asked with drones in the air
         # take-offs waiting for their drones to arm: (ARM handle, TAKEOFF, already armed)
         self._after_arm: list[tuple[CommandHandle, fp.Command, list[int]]] = []
         self._table_rows: set[int] = set()
@@ -655,7 +664,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self.action_clear_log()
             return None
         if parsed.name == "quit":
-            self.exit(0)
+            self.action_quit()
             return None
         if parsed.name == "status":
             self._status(parsed.drones)
@@ -703,6 +712,28 @@ class ConsoleApp(App[int], inherit_bindings=False):
                 self._write_log(
                     "console_cancel", handle=handle.id, command=handle.name, drones=pending
                 )
+
+    def action_quit(self) -> None:  # type: ignore[override]
+        """Quit (Ctrl+Q, ``quit``); with drones in the air only when asked twice within
+        :data:`QUIT_CONFIRM_S`: this console holds their link, and without it they fail
+        safe."""
+        flying = [
+            d for d, state in sorted(self.gs.fleet.drones.items())
+            if state.mode in _IN_THE_AIR and not state.silent
+        ]  # fmt: skip
+        now = time.monotonic()
+        if flying and (self._quit_asked is None or now - self._quit_asked > QUIT_CONFIRM_S):
+            self._quit_asked = now
+            self.say(
+                f"{_ids(flying)} in the air, and this console holds the link: once it quits "
+                f"they fail safe (hold {LINK_TIMEOUT_S:g} s after the last packet, then land "
+                f"{LINK_LOSS_LAND_S:g} s later). quit again within {QUIT_CONFIRM_S:g} s to quit",
+                "warning",
+            )
+            self._write_log("console_quit_asked", drones=flying)
+            return
+        self._write_log("console_quit", drones_in_the_air=flying)
+        self.exit(0)
 
     def action_abort_all(self) -> None:
         """The abort key: ABORT to every drone at once, before anything else queued."""

@@ -252,6 +252,17 @@ def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_dr
                 assert await until(pilot, lambda: "STALE" not in app.table_text()[3]["heard"])
                 assert ("info", "drone 3 heard again") in app.messages
 
+                # drone 2 in the air (HOLD): the first quit asks, the second quits
+                drones[1].mode = 3
+                assert await until(pilot, lambda: app.table_text()[2]["mode"] == "HOLD")
+                await enter_line(pilot, app, "quit")
+                await pilot.pause(0.05)
+                assert app.return_code is None
+                warning = app.messages[-1]
+                assert warning[0] == "warning" and warning[1].startswith(
+                    "drone 2 in the air, and this console holds the link: once it quits they "
+                    "fail safe (hold 1.5 s after the last packet, then land 10 s later)"
+                )
                 await enter_line(pilot, app, "quit")
                 await pilot.pause(0.05)
             assert app.return_code == 0
