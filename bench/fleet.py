@@ -5,7 +5,10 @@ Round trip: the ground station's fleet API (``GroundStation.command``) → its s
 (pyserial ``socket://`` to the relay's TCP side) → the ground relay's firmware → the simulated
 ESP-NOW air → each drone's radio endpoint and commander → the ACK back the same way. The
 fleet SIL runs in real time in a thread of the same process; PING to all five drones,
-repeatedly, with 0 % and with 30 % of the air's packets lost.
+repeatedly, with 0 % and with 30 % of the air's packets lost. The same through
+``corequad-gs serve`` (a ``FleetService`` in a thread, its client a ``ServiceConnection``):
+the drones' round trips as the tracker times them, and the command as its client waits for
+it (request to result), against the direct command's wait in the same run.
 
 Fleet size: the byte-level fleet SIL stepped as fast as it goes (no pacing) with every drone
 hovering at 2 m; real-time factor against the number of drones. In real time the fleet also
@@ -24,8 +27,10 @@ import time
 
 import numpy as np
 
+from groundstation.client import ServiceConnection
 from groundstation.fleet import Fleet
 from groundstation.link import GroundStation, RelayLink
+from groundstation.service import FleetService
 from protocol import fleet as fp
 from sim_bridge.runs.fleet import FleetConfig, FleetSil
 
@@ -33,28 +38,53 @@ KEY = fp.generate_key(bytes(range(32)))
 HEADROOM = 1.25
 
 
-def round_trips(rounds: int, loss: float) -> list[float]:
+def round_trips(rounds: int, loss: float, *, service: bool = False) -> tuple[list, list]:
+    """(per-drone round trips, per-command waits) in seconds: PING to all five drones,
+    ``rounds`` times, directly or through a FleetService."""
     sim = FleetSil(FleetConfig(drones=5, seed=1, serial="tcp-listen://127.0.0.1:0", key=KEY,
                                loss=loss, spin_us=200))  # fmt: skip
     thread = threading.Thread(target=sim.run, daemon=True)
     thread.start()
     gs = GroundStation(RelayLink(sim.where), Fleet(KEY))
     rtts: list[float] = []
+    waits: list[float] = []
+    svc = stop = svc_thread = conn = None
     try:
         gs.open()
         if not gs.run_until(lambda: len(gs.fleet.known()) == 5, 10.0):
             raise RuntimeError("the five drones were not heard")
+        if service:
+            svc = FleetService(gs, ("127.0.0.1", 0))
+            svc.open()
+            stop = threading.Event()
+            svc_thread = threading.Thread(target=svc.run, args=(stop.is_set,), daemon=True)
+            svc_thread.start()
+            conn = ServiceConnection(svc.address)
         for _ in range(rounds):
-            handle = gs.command(fp.Command(fp.PING), "all", timeout=3.0)
-            gs.run_until(lambda h=handle: h.done, 4.0)
-            rtts += [r.rtt_s for r in handle.results.values() if r.ok and r.rtt_s is not None]
-            gs.run_for(0.05)
+            t0 = time.perf_counter()
+            if conn is not None:
+                result = conn.command("ping", "all", timeout=3.0)
+                waits.append(time.perf_counter() - t0)
+                rtts += [r["rtt_s"] for r in result.results if r["ok"] and r["rtt_s"] is not None]
+                time.sleep(0.05)
+            else:
+                handle = gs.command(fp.Command(fp.PING), "all", timeout=3.0)
+                gs.run_until(lambda h=handle: h.done, 4.0)
+                waits.append(time.perf_counter() - t0)
+                rtts += [r.rtt_s for r in handle.results.values() if r.ok and r.rtt_s is not None]
+                gs.run_for(0.05)
     finally:
+        if conn is not None:
+            conn.close()
+        if stop is not None:
+            stop.set()
+            svc_thread.join(5)
+            svc.close()
         gs.close()
         sim.stop()
         thread.join(5)
         sim.close()
-    return rtts
+    return rtts, waits
 
 
 def hover_rtf(drones: int, seconds: float = 4.0) -> float:
@@ -89,13 +119,22 @@ def main() -> int:
     print(f"python {sys.version.split()[0]}")
     results = {}
     for loss in (0.0, 0.3):
-        rtt = np.array(round_trips(args.rounds, loss)) * 1000
-        results[loss] = rtt
-        print(f"round trip to 5 drones, {loss:.0%} loss: {len(rtt)} ACKs of {5 * args.rounds}, "
-              f"p50 {np.percentile(rtt, 50):.1f} ms, p99 {np.percentile(rtt, 99):.1f} ms, "
-              f"max {rtt.max():.1f} ms")  # fmt: skip
+        for via in ("direct", "service"):
+            rtt, wait = round_trips(args.rounds, loss, service=via == "service")
+            rtt, wait = np.array(rtt) * 1000, np.array(wait) * 1000
+            results[loss, via] = (rtt, wait)
+            print(f"{via:7s} {loss:3.0%} loss: {len(rtt)} ACKs of {5 * args.rounds}; drone round "
+                  f"trip p50 {np.percentile(rtt, 50):.1f} ms, p99 {np.percentile(rtt, 99):.1f} "
+                  f"ms, max {rtt.max():.1f} ms; command to all p50 "
+                  f"{np.percentile(wait, 50):.1f} ms, "
+                  f"p99 {np.percentile(wait, 99):.1f} ms")  # fmt: skip
+        (_, d), (_, v) = results[loss, "direct"], results[loss, "service"]
+        print(f"  {loss:.0%} loss: command wait via the service / direct: p50 "
+              f"{np.percentile(v, 50) / np.percentile(d, 50):.2f}, p99 "
+              f"{np.percentile(v, 99) / np.percentile(d, 99):.2f}")  # fmt: skip
+    p99 = {k: np.percentile(r[0], 99) for k, r in results.items()}
     print(
-        f"p99 30 % / 0 %: {np.percentile(results[0.3], 99) / np.percentile(results[0.0], 99):.2f}"
+        f"drone round trip p99 30 % / 0 % (direct): {p99[0.3, 'direct'] / p99[0.0, 'direct']:.2f}"
     )
     rtf = {}
     n = 1
