@@ -42,6 +42,7 @@ from textual.timer import Timer
 from textual.widgets import DataTable, Footer, Input, RichLog, Static
 
 from firmware_ref.params import PARAMS
+from groundstation.diagnosis import problem_kind, problems
 from groundstation.fleet import (
     DEFAULT_TIMEOUT_S,
     SILENT_AFTER_S,
@@ -494,6 +495,8 @@ class ConsoleApp(App[int], inherit_bindings=False):
         self.messages: list[tuple[str, str]] = []
         self._tracked: list[CommandHandle] = []  # for one summary line each when done
         self._quit_asked: float | None = None  # when quit was asked with drones in the air
+        self._problems: list[str] = []  # what is wrong with the link (groundstation.diagnosis)
+        self._problems_said: set[str] = set()
         # take-offs waiting for their drones to arm: (ARM handle, TAKEOFF, already armed)
         self._after_arm: list[tuple[CommandHandle, fp.Command, list[int]]] = []
         self._table_rows: set[int] = set()
@@ -836,6 +839,12 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self._table_rows.discard(gone)
         if added:
             table.sort("id")
+        self._problems = problems(self.gs.fleet, self.gs.link)
+        for problem in self._problems:
+            if problem_kind(problem) not in self._problems_said:  # once per kind of problem
+                self._problems_said.add(problem_kind(problem))
+                self.say(problem, "warning")
+                self._write_log("console_problem", message=problem)
         status.update(self._status_line())
 
     def _status_line(self) -> Text:
@@ -855,6 +864,9 @@ class ConsoleApp(App[int], inherit_bindings=False):
             text.append(f" | {rejected} packets rejected", style="yellow")
         if fleet.key.is_insecure:
             text.append(" | INSECURE KEY", style="bold red")
+        if self._problems:
+            more = f" (+{len(self._problems) - 1})" if len(self._problems) > 1 else ""
+            text.append(f" | {self._problems[0][:70]}{more}", style="bold red")
         return text
 
     def table_text(self) -> dict[int, dict[str, str]]:

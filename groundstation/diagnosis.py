@@ -9,11 +9,12 @@ gateway's log and the service's state all print :func:`problems`.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from protocol import fleet as fp
 
-__all__ = ["INSECURE_FLEET_ID", "problems"]
+__all__ = ["INSECURE_FLEET_ID", "problem_kind", "problems"]
 
 INSECURE_FLEET_ID = fp.FleetKey.insecure().fleet_id
 _GARBAGE_MIN_BYTES = 64  # fewer dropped bytes are a resync, not a problem
@@ -46,17 +47,27 @@ def problems(fleet: Any, link: Any) -> list[str]:
             why = "drones with a fleet key, and this ground station runs --insecure"
         else:
             why = "drones with another key (check --key)"
-        out.append(f"{n} packets of fleet 0x{foreign:08x}, not ours ({ours}): {why}")
+        out.append(f"{_packets(n)} of fleet 0x{foreign:08x}, not ours ({ours}): {why}")
     bad_tag = fleet.rejects.get(fp.BAD_TAG, 0)
     if bad_tag:
         out.append(
-            f"{bad_tag} packets of our fleet id failed authentication (bad_tag): altered, or "
+            f"{_packets(bad_tag)} of our fleet id failed authentication (bad_tag): altered, or "
             "made with another key of the same fleet id"
         )
     wrong_epoch = fleet.rejects.get(fp.WRONG_EPOCH, 0)
     if wrong_epoch and not fleet.accepted:
         out.append(
-            f"{wrong_epoch} packets echo an earlier epoch of ours: another ground station "
+            f"{_packets(wrong_epoch)} echo an earlier epoch of ours: another ground station "
             "with this key, or replays"
         )
     return out
+
+
+def _packets(n: int) -> str:
+    return f"{n} packet" if n == 1 else f"{n} packets"
+
+
+def problem_kind(problem: str) -> str:
+    """The same problem with other counts is the same kind: a tool that tells each kind once
+    compares these (the problem's first clause, its numbers blanked)."""
+    return re.sub(r"\d+", "#", re.sub(r"packets?", "packets", problem.split(":")[0]))

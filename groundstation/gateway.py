@@ -103,6 +103,7 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_ref.params import PARAMS
+from groundstation.diagnosis import problem_kind, problems
 from groundstation.fleet import (
     ACKED,
     DEFAULT_TIMEOUT_S,
@@ -187,6 +188,7 @@ _SUPPORTED = frozenset(
     }
 )
 _TEMPORARY = frozenset({fp.BUSY, fp.NO_GNSS_FIX, fp.STALE_COMMAND})
+PROBLEM_CHECK_S = 2.0  # how often the link's problems are looked for (groundstation.diagnosis)
 
 # ArduCopter's mode numbers (ArduCopter/mode.h; pymavlink mavutil.mode_mapping_acm)
 COPTER_AUTO, COPTER_GUIDED, COPTER_LOITER, COPTER_RTL, COPTER_LAND = 3, 4, 5, 6, 9
@@ -822,6 +824,8 @@ class MavlinkGateway:
         self.ignored = 0  # received messages from a presented system id (a loop)
         self.unknown_target = 0  # commands to a system id the fleet does not know
         self.duplicates = 0  # repeated COMMAND_LONGs joined to the pending one
+        self._problems_at = 0.0
+        self._problems_told: set[str] = set()
 
     # -- running
 
@@ -841,6 +845,9 @@ class MavlinkGateway:
         if self.service is not None:
             self.service.pump()
         now = self.gs.clock()
+        if now >= self._problems_at:
+            self._problems_at = now + PROBLEM_CHECK_S
+            self._tell_problems()
         self._receive(now)
         self._resolve(now)
         self._stream(now)
@@ -924,6 +931,17 @@ class MavlinkGateway:
                     for msg in telemetry_messages(drone, now):
                         self._send(drone_id, msg, now)
                 system.next_stream = _next(system.next_stream, period, now)
+
+    def _tell_problems(self) -> None:
+        """What is wrong with the link (a wrong key, garbage, a closed port), in the log and
+        on the report, once per kind while it lasts."""
+        now_kinds = set()
+        for problem in problems(self.fleet, self.gs.link):
+            kind = problem_kind(problem)
+            now_kinds.add(kind)
+            if kind not in self._problems_told:
+                self._note(f"warning: {problem}", "link_problem", problem=problem)
+        self._problems_told = now_kinds
 
     def _note(self, message: str, event: str, *, quiet: bool = False, **fields: Any) -> None:
         if self.gs.log is not None:

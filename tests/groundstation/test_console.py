@@ -378,3 +378,34 @@ def test_complete():
     assert complete("clear ") == ("clear ", [])
     assert len(console.help_lines()) == len(console.COMMAND_NAMES) + 1
     assert console.help_lines("goto")[0].startswith("goto DRONES N E D")
+
+
+def test_a_wrong_key_is_named_in_the_header_and_the_pane(
+    tmp_path, key_file, fake_drone, fake_relay
+):
+    """A fleet of another key was once shown as "(no drones heard)" and nothing else."""
+    other = fp.FleetKey(bytes(range(9, 41)))
+    with fake_relay([fake_drone(4, other)]) as relay:
+        args = make_args("--port", relay.url, "--key", str(key_file), "--log",
+                         str(tmp_path / "f.jsonl"))  # fmt: skip
+        session = console.open_session(args)
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=SIZE) as pilot:
+                assert await until(
+                    pilot, lambda: any("not ours" in t for _, t in app.messages), 5.0
+                )
+                await pilot.pause(0.3)
+                warned = [t for level, t in app.messages if "not ours" in t]
+                assert len(warned) == 1  # told once, although the count keeps rising
+                assert f"fleet 0x{other.fleet_id:08x}, not ours" in warned[0]
+                assert "drones with another key (check --key)" in warned[0]
+                status = str(app.query_one("#status").render())
+                assert "not ours" in status and app.table_text() == {}
+
+        run(scenario())
+        session.close(0)
+    records = read_log(tmp_path / "f.jsonl")
+    logged = [r["message"] for r in records if r["event"] == "console_problem"]
+    assert len(logged) == 1 and "not ours" in logged[0]

@@ -921,3 +921,15 @@ def test_arducopter_style_modes_commands_and_requests(tmp_path):
         )  # fmt: skip
         client.wait_for(lambda ms: len(drones[1].executed) == 2, 3.0)
         assert drones[1].executed[-1] == fp.Command.goto(5000, -2000, -3000)
+
+
+def test_the_gateway_logs_a_wrong_key_once(tmp_path):
+    """The gateway ran silently (and exited 0) against drones of another fleet."""
+    other = fp.FleetKey(bytes(range(60, 92)))
+    with running([FakeDrone(1, other, mode=1)], tmp_path) as (gateway, client, _):
+        client.pump(2.5)
+        assert not gateway.systems  # nothing to present
+    records = read_log(tmp_path / "fleet.jsonl")
+    told = [r["problem"] for r in records if r["event"] == "link_problem"]
+    assert len(told) == 1 and f"fleet 0x{other.fleet_id:08x}, not ours" in told[0]
+    assert "drones with a fleet key, and this ground station runs --insecure" in told[0]
