@@ -630,6 +630,7 @@ _COLUMNS = (  # title, key, format; MODE, FIX and HEALTH are left-aligned
     ("N m", "n", "{:.2f}"),
     ("E m", "e", "{:.2f}"),
     ("D m", "d", "{:.2f}"),
+    ("HOME N/E m", "home", "{}"),
     ("BATT V", "battery_v", "{:.2f}"),
     ("FIX", "fix", "{}"),
     ("SATS", "satellites", "{}"),
@@ -646,7 +647,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     what is not known yet."""
     cells = [[title for title, _, _ in _COLUMNS]]
     for row in rows:
-        pos = row.get("position_ned_m") or [None, None, None]
+        # one frame for the fleet (from the first drone's home) where the homes are known
+        pos = row.get("fleet_position_ned_m") or row.get("position_ned_m") or [None] * 3
+        offset = row.get("home_offset_ned_m")
         fix = row.get("gnss_fix")
         health = ",".join(row.get("health") or []) or "ok"
         if row.get("mode") == "FAILSAFE" and health == "ok":
@@ -658,6 +661,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             "n": pos[0],
             "e": pos[1],
             "d": pos[2],
+            "home": None if offset is None else f"{offset[0]:.2f}/{offset[1]:.2f}",
             "fix": None if fix is None else fleet.GNSS_FIX_NAMES.get(fix, str(fix)),
             "health": health + (" (silent)" if row.get("silent") else ""),
         }

@@ -74,6 +74,7 @@ __all__ = [
     "RetryPolicy",
     "choose_epoch",
     "describe_detail",
+    "home_offset_ned",
     "read_epoch_state",
     "reserve_epoch",
     "result_name",
@@ -454,6 +455,30 @@ class DroneState:
 
 def _listed(value: tuple[float, ...] | None) -> list[float] | None:
     return None if value is None else list(value)
+
+
+_WGS84_A = 6378137.0
+_WGS84_E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)
+
+
+def home_offset_ned(
+    origin: tuple[float, float, float], home: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """NED metres of ``home`` (lat °, lon °, height m) from ``origin``, on the tangent plane
+    at the origin with WGS-84's radii of curvature there (millimetres over a field's few
+    hundred metres; the drones' homes are metres apart)."""
+    lat0, lon0, h0 = origin
+    lat, lon, h = home
+    phi = math.radians(lat0)
+    w = math.sqrt(1 - _WGS84_E2 * math.sin(phi) ** 2)
+    meridian = _WGS84_A * (1 - _WGS84_E2) / w**3  # north-south radius of curvature
+    normal = _WGS84_A / w  # east-west (prime vertical)
+    dlon = (lon - lon0 + 180.0) % 360.0 - 180.0
+    return (
+        math.radians(lat - lat0) * (meridian + h0),
+        math.radians(dlon) * (normal + h0) * math.cos(phi),
+        -(h - h0),
+    )
 
 
 # -- commands ---------------------------------------------------------------------------------
@@ -1408,6 +1433,24 @@ class Fleet:
     # -- reading ----------------------------------------------------------------------
 
     def table(self, now: float | None = None) -> list[dict[str, Any]]:
-        """The fleet table: :meth:`DroneState.as_dict` of every drone, in id order."""
+        """The fleet table: :meth:`DroneState.as_dict` of every drone, in id order, plus the
+        positions in one frame for the whole fleet: ``home_offset_ned_m`` (the drone's home
+        from the fleet's origin, the home of the lowest-numbered drone that reports one) and
+        ``fleet_position_ned_m`` (offset + its own NED position); None while its home or the
+        origin is unknown."""
         now = self._now(now)
-        return [self.drones[d].as_dict(now) for d in self.known()]
+        rows = [self.drones[d].as_dict(now) for d in self.known()]
+        origin = next((self.drones[d].home for d in self.known() if self.drones[d].home), None)
+        for row in rows:
+            offset = None
+            home = self.drones[row["id"]].home
+            if origin is not None and home is not None:
+                offset = [round(v, 3) for v in home_offset_ned(origin, home)]
+            row["home_offset_ned_m"] = offset
+            pos = row["position_ned_m"]
+            row["fleet_position_ned_m"] = (
+                None
+                if offset is None or pos is None
+                else [round(o + p, 3) for o, p in zip(offset, pos, strict=True)]
+            )
+        return rows

@@ -24,9 +24,11 @@ from groundstation.fleet import (
     Fleet,
     RetryPolicy,
     choose_epoch,
+    home_offset_ned,
     read_epoch_state,
     reserve_epoch,
 )
+from groundstation.gateway import ned_to_geodetic
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC
@@ -849,3 +851,34 @@ def test_mutated_packets_never_raise_and_are_all_rejected():
     assert fleet.accepted == 3 and sum(fleet.rejects.values()) == 2000
     for frame in (sl.StatusRequest(), sl.SetChannel(channel=3), sl.Log(level=1, text="x"), None):
         fleet.handle_frame(frame)
+
+
+@pytest.mark.parametrize("lat0", [0.0, 47.3977419, -33.9, 69.6])
+def test_home_offsets_invert_the_gateways_geodetic_conversion(lat0):
+    """home_offset_ned against groundstation.gateway.ned_to_geodetic (itself checked against
+    an ECEF reference in test_gateway.py): a few hundred metres round trip to millimetres."""
+    origin = (lat0, 8.5455938, 488.0)
+    for ned in [(3.0, 0.0, 0.0), (0.0, 3.0, 0.0), (-120.0, 250.0, -4.5), (400.0, -300.0, 2.0)]:
+        home = ned_to_geodetic(*origin, *ned)
+        assert home_offset_ned(origin, home) == pytest.approx(ned, abs=2e-3)
+
+
+def test_the_table_puts_every_drone_in_one_frame():
+    clock = FakeClock()
+    fleet = make_fleet(clock)
+    origin = (47.3977419, 8.5455938, 488.0)
+    for drone_id, east in ((1, 0.0), (2, 3.0)):
+        lat, lon, alt = ned_to_geodetic(*origin, 0.0, east, 0.0)
+        d = Drone(drone_id)
+        hb = fp.Heartbeat(
+            mode=3, fw_major=1, fw_minor=0, fw_patch=0, health=0, uptime_ms=1000,
+            link_rssi_dbm=-50, link_quality=100, home_lat_e7=round(lat * 1e7),
+            home_lon_e7=round(lon * 1e7), home_alt_mm=round(alt * 1000),
+        )  # fmt: skip
+        fleet.handle_frame(d.rx(hb))
+        fleet.handle_frame(d.telemetry(mode=3, down_mm=-2000))  # north 1.5, east -0.25 (home)
+    rows = {r["id"]: r for r in fleet.table()}
+    assert rows[1]["home_offset_ned_m"] == [0.0, 0.0, 0.0]
+    assert rows[2]["home_offset_ned_m"] == pytest.approx([0.0, 3.0, 0.0], abs=0.02)
+    assert rows[1]["fleet_position_ned_m"] == pytest.approx([1.5, -0.25, -2.0], abs=0.01)
+    assert rows[2]["fleet_position_ned_m"] == pytest.approx([1.5, 2.75, -2.0], abs=0.02)
