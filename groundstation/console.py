@@ -781,7 +781,8 @@ class ConsoleApp(App[int], inherit_bindings=False):
 
     @staticmethod
     def _cells(row: dict[str, Any]) -> dict[str, str]:
-        pos = row["position_ned_m"]
+        # one frame for the fleet (from the first drone's home) where the homes are known
+        pos = row.get("fleet_position_ned_m") or row["position_ned_m"]
         battery = "-"
         if row["battery_v"] is not None:
             battery = f"{row['battery_v']:.2f} V"

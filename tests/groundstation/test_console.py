@@ -409,3 +409,15 @@ def test_a_wrong_key_is_named_in_the_header_and_the_pane(
     records = read_log(tmp_path / "f.jsonl")
     logged = [r["message"] for r in records if r["event"] == "console_problem"]
     assert len(logged) == 1 and "not ours" in logged[0]
+
+
+def test_the_table_shows_positions_in_the_fleets_frame_where_homes_are_known():
+    row = {
+        "id": 2, "mode": "HOLD", "position_ned_m": [1.5, -0.25, -2.0], "altitude_m": 2.0,
+        "battery_v": None, "battery_percent": None, "gnss_fix": None, "satellites": None,
+        "link_quality": 100, "drone_link_quality": None, "health": [], "last_heard_s": 0.1,
+        "fleet_position_ned_m": [1.5, 2.75, -2.0],
+    }  # fmt: skip
+    assert ConsoleApp._cells(row)["position"] == "1.50 / 2.75 / -2.00"  # 3 m east of drone 1
+    row["fleet_position_ned_m"] = None  # no home yet: the drone's own frame
+    assert ConsoleApp._cells(row)["position"] == "1.50 / -0.25 / -2.00"
