@@ -25,7 +25,6 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from firmware_ref.params import PARAMS
 from groundstation import commands
 from groundstation.client import (
     ServiceConnection,
@@ -34,7 +33,14 @@ from groundstation.client import (
     describe_result,
 )
 from groundstation.diagnosis import problems
-from groundstation.fleet import ACKED, BROADCAST_TO_ALL, DEFAULT_TIMEOUT_S, CommandHandle
+from groundstation.fleet import (
+    ACKED,
+    BROADCAST_TO_ALL,
+    DEFAULT_TIMEOUT_S,
+    LINK_LOSS_LAND_S,
+    LINK_TIMEOUT_S,
+    CommandHandle,
+)
 from groundstation.service import FleetService, format_address, state_snapshot
 from groundstation.service import ServiceError as ServeError
 from groundstation.session import (
@@ -67,8 +73,6 @@ _DEFAULTS: dict[str, Any] = {
     "service": None,
     "no_service": False,
 }
-LINK_TIMEOUT_S = PARAMS["cmd.link_timeout_ms"].default / 1000  # the drones' failsafe (hold)
-LINK_LOSS_LAND_S = PARAMS["cmd.link_loss_land_ms"].default / 1000  # then they land
 _NEEDS_LINK = frozenset({"takeoff", "goto"})  # commands after which a drone flies on
 
 

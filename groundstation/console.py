@@ -41,10 +41,14 @@ from textual.css.query import NoMatches
 from textual.timer import Timer
 from textual.widgets import DataTable, Footer, Input, RichLog, Static
 
-from firmware_ref.params import PARAMS
+from groundstation import commands
 from groundstation.diagnosis import problem_kind, problems
 from groundstation.fleet import (
+    AIRBORNE_MODES,
     DEFAULT_TIMEOUT_S,
+    LINK_LOSS_LAND_S,
+    LINK_TIMEOUT_S,
+    MODE_DISARMED,
     SILENT_AFTER_S,
     CommandHandle,
     FleetEvent,
@@ -85,11 +89,8 @@ __all__ = [
 ABORT_KEY = "f1"  # an F-key: never typed by accident, not eaten by the Input or by tmux
 STEP_INTERVAL_S = 0.02  # GroundStation.step() from a timer
 REFRESH_INTERVAL_S = 0.25  # the drone table and the status line
-DEFAULT_TAKEOFF_ALT_M = PARAMS["cmd.takeoff_alt"].default  # the drone's own default
-LINK_TIMEOUT_S = PARAMS["cmd.link_timeout_ms"].default / 1000  # the drones' failsafe
-LINK_LOSS_LAND_S = PARAMS["cmd.link_loss_land_ms"].default / 1000
+DEFAULT_TAKEOFF_ALT_M = commands.DEFAULT_TAKEOFF_ALT_M  # the drone's own default
 QUIT_CONFIRM_S = 5.0  # a second quit within this long quits with drones in the air
-_IN_THE_AIR = frozenset({2, 3, 4, 5, 6, 7, 8})  # TAKEOFF … MISSION (protocol.fleet.MODE_NAMES)
 MAX_LOG_LINES = 2000  # lines kept in the log pane (the fleet log keeps everything)
 MAX_HISTORY = 500
 
@@ -693,7 +694,9 @@ class ConsoleApp(App[int], inherit_bindings=False):
             # as QGroundControl's take-off: a disarmed drone is armed first (the fleet
             # protocol itself refuses TAKEOFF with NOT_ARMED)
             targets = fleet.known() if isinstance(drones, str) else list(drones)
-            disarmed = [d for d in targets if d in fleet.drones and fleet.drones[d].mode == 0]
+            disarmed = [
+                d for d in targets if d in fleet.drones and fleet.drones[d].mode == MODE_DISARMED
+            ]
             if disarmed:
                 self.say(f"arming {_ids(disarmed)} first", "hint")
                 arm = self.gs.command(fp.Command.arm(), disarmed, timeout=self.command_timeout)
@@ -722,7 +725,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
         safe."""
         flying = [
             d for d, state in sorted(self.gs.fleet.drones.items())
-            if state.mode in _IN_THE_AIR and not state.silent
+            if state.mode in AIRBORNE_MODES and not state.silent
         ]  # fmt: skip
         now = time.monotonic()
         if flying and (self._quit_asked is None or now - self._quit_asked > QUIT_CONFIRM_S):

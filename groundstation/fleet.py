@@ -45,6 +45,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from firmware_ref.params import PARAMS
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC, format_mac
@@ -52,13 +53,17 @@ from protocol.espnow import BROADCAST_MAC, format_mac
 __all__ = [
     "ABORT_RETRY",
     "ACKED",
+    "AIRBORNE_MODES",
     "BROADCAST_TO_ALL",
     "CANCELLED",
     "DEFAULT_RETRY",
     "DEFAULT_TIMEOUT_S",
     "HEARTBEAT_INTERVAL_S",
+    "LINK_LOSS_LAND_S",
     "LINK_QUALITY_WINDOW_S",
+    "LINK_TIMEOUT_S",
     "MAX_STALE_RETRIES",
+    "MODE_DISARMED",
     "NOMINAL_DRONE_RATE_HZ",
     "NOT_SENT",
     "NO_ANSWER",
@@ -105,7 +110,12 @@ CANCELLED = "cancelled"
 
 OK_RESULTS = frozenset({fp.ACCEPTED, fp.ALREADY_IN_MODE})  # ACK results that are a success
 BROADCAST_TO_ALL = frozenset({fp.ABORT, fp.LAND})  # "to all": one broadcast first (§7.2)
-_AIRBORNE_MODES = frozenset({2, 3, 4, 5, 6, 7, 8})  # TAKEOFF … MISSION: a reboot is an incident
+AIRBORNE_MODES = frozenset({2, 3, 4, 5, 6, 7, 8})  # TAKEOFF … MISSION: a reboot is an incident
+MODE_DISARMED = 0  # protocol.fleet.MODE_NAMES
+# the drones' ground-link failsafe (firmware_ref.commander): hold this long after the last
+# fresh ground-station packet, then land this long later
+LINK_TIMEOUT_S = PARAMS["cmd.link_timeout_ms"].default / 1000
+LINK_LOSS_LAND_S = PARAMS["cmd.link_loss_land_ms"].default / 1000
 _PRIORITY = {fp.ABORT: 0, fp.LAND: 1}  # poll order: ABORT first, then LAND, then the rest
 
 
@@ -310,6 +320,12 @@ class DroneState:
         history = self._history
         while history and history[0][0] < now - LINK_QUALITY_WINDOW_S:
             history.popleft()
+
+    def _restarted(self, now: float) -> None:
+        """A new life of the drone (a reboot, a restart): its counter and history begin again."""
+        self.reboots += 1
+        self._history.clear()
+        self.first_heard = now
 
     def age(self, now: float) -> float:
         """Seconds since its latest accepted packet."""
@@ -929,10 +945,8 @@ class Fleet:
         old, drone.epoch = drone.epoch, p.epoch
         # packets of the epochs it left are accepted again only with a fresh echo
         self._abandoned[p.src] = max(self._abandoned.get(p.src, 0), old or 0)
-        drone.reboots += 1
-        drone._history.clear()
-        drone.first_heard = now
-        airborne = drone.mode in _AIRBORNE_MODES
+        drone._restarted(now)
+        airborne = drone.mode in AIRBORNE_MODES
         self._emit(
             "drone_restart",
             p.src,
@@ -956,8 +970,7 @@ class Fleet:
             )
             self._adopt(p.src, now)
         elif drone.epoch is not None and p.epoch > drone.epoch:
-            drone.reboots += 1
-            airborne = drone.mode in _AIRBORNE_MODES
+            airborne = drone.mode in AIRBORNE_MODES
             self._emit(
                 "drone_reboot",
                 p.src,
@@ -967,8 +980,7 @@ class Fleet:
                 {"old_epoch": drone.epoch, "epoch": p.epoch, "mode": drone.mode_name},
                 now,
             )
-            drone._history.clear()  # its counter restarted
-            drone.first_heard = now
+            drone._restarted(now)
         if drone.silent:
             drone.silent = False
             self._emit("drone_back", p.src, message=f"drone {p.src} heard again", now=now)

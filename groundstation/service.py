@@ -49,7 +49,7 @@ from typing import Any
 
 from groundstation import commands
 from groundstation.diagnosis import problems
-from groundstation.fleet import BROADCAST_TO_ALL, CommandHandle, FleetEvent
+from groundstation.fleet import BROADCAST_TO_ALL, MODE_DISARMED, CommandHandle, FleetEvent
 from groundstation.link import GroundStation, LinkEvent
 from protocol import fleet as fp
 
@@ -69,7 +69,6 @@ PROTOCOL_VERSION = 1
 MAX_CLIENT_BACKLOG = 4 << 20  # bytes queued for one client before it is dropped
 MAX_REQUEST_LINE = 64 << 10
 DEFAULT_LISTEN_S = 1.2  # "all" with no drone known yet: hear the fleet this long first
-_MODE_DISARMED = 0  # protocol.fleet.MODE_NAMES
 _ALLOWED_OPS = ("command", "status", "subscribe", "unsubscribe", "cancel")
 
 
@@ -593,7 +592,7 @@ def _started(pending: _Pending) -> dict[str, Any]:
 
 def _disarmed(gs: GroundStation, drone: int) -> bool:
     state = gs.fleet.drones.get(drone)
-    return state is not None and state.mode == _MODE_DISARMED
+    return state is not None and state.mode == MODE_DISARMED
 
 
 def _parse_drones(value: Any) -> Any:

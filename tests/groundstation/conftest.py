@@ -21,6 +21,7 @@ from collections import Counter
 
 import pytest
 
+from groundstation import cli
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC
@@ -241,6 +242,15 @@ class FakeRelay:
 
     def commands(self) -> list[tuple[bytes, fp.FleetPacket]]:
         return [(mac, p) for mac, p in self.radio_tx if p is not None and p.type == fp.COMMAND]
+
+
+@pytest.fixture
+def key_file(tmp_path, capsys):
+    """A fleet key file written by ``corequad-gs keygen``."""
+    path = tmp_path / "fleet.key"
+    assert cli.main(["keygen", "--out", str(path)]) == 0
+    capsys.readouterr()
+    return path
 
 
 @pytest.fixture(autouse=True)

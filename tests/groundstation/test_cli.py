@@ -24,14 +24,6 @@ from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC
 
 
-@pytest.fixture
-def key_file(tmp_path, capsys):
-    path = tmp_path / "fleet.key"
-    assert cli.main(["keygen", "--out", str(path)]) == 0
-    capsys.readouterr()
-    return path
-
-
 def load_key(path) -> fp.FleetKey:
     return fp.parse_key_file(path.read_text())
 

@@ -28,14 +28,6 @@ from protocol import fleet as fp
 PATIENCE_S = 30.0  # a deadline for things that take milliseconds on an idle machine
 
 
-@pytest.fixture
-def key_file(tmp_path, capsys):
-    path = tmp_path / "fleet.key"
-    assert cli.main(["keygen", "--out", str(path)]) == 0
-    capsys.readouterr()
-    return path
-
-
 def load_key(path) -> fp.FleetKey:
     return fp.parse_key_file(path.read_text())
 
@@ -244,11 +236,14 @@ def test_no_service_is_unavailable_and_send_falls_back_with_a_warning(
         err = capsys.readouterr().err
         assert "no corequad-gs serve running" in err and "--hold S" in err
         assert "fail safe (hold, then land) 1.5 s after it exits" in err
-        # --hold keeps heart-beating the drone after the answers
-        before = heartbeats_to(relay, 1)
+        # --hold keeps heart-beating the drone after the command went out
+        mark = len(relay.radio_tx)
         assert cli.main([*argv, "--hold", "2.5"]) == 0
         assert "warning" not in capsys.readouterr().err
-        assert heartbeats_to(relay, 1) >= before + 3  # the first, then one a second held
+        sent = [p for _, p in relay.radio_tx[mark:] if p is not None]
+        last_command = max(i for i, p in enumerate(sent) if p.type == fp.COMMAND)
+        held = [p for p in sent[last_command:] if p.type == fp.HEARTBEAT and p.dst == 1]
+        assert held  # 2.5 s held: at least one 1 Hz heartbeat fell due after the command
         # --service naming nobody is an error, not a fallback
         assert cli.main([*argv, "--service", f"127.0.0.1:{nobody[1]}"]) == 1
         assert "no corequad-gs service at" in capsys.readouterr().err

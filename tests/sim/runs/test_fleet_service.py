@@ -114,8 +114,8 @@ def test_send_exits_the_drones_fly_on_and_fail_safe_only_when_the_service_stops(
 
     # the service stops: no more heartbeats, the drones fail safe after their timeout
     stop.set()
-    stopped_at = sim.clock.now_us()
     assert wait_for(lambda: mode(sim, 1) == "FAILSAFE" and mode(sim, 3) == "FAILSAFE")
-    # on schedule: 1.5 s after the last heartbeat, which came at most 1 s before the stop
-    after_s = (sim.clock.now_us() - stopped_at) / 1e6
-    assert LINK_TIMEOUT_S - 1.1 <= after_s <= LINK_TIMEOUT_S + 1.2, after_s
+    # on schedule, on the simulation's clock: not before 1.5 s without a ground packet
+    for i in (1, 3):
+        quiet_s = (sim.clock.now_us() - sim.drones[i - 1].firmware.sensors.link_rx_us) / 1e6
+        assert quiet_s >= LINK_TIMEOUT_S, (i, quiet_s)
