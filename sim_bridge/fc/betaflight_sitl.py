@@ -40,6 +40,7 @@ import calendar
 import collections
 import contextlib
 import math
+import os
 import socket
 import struct
 import time
@@ -308,6 +309,11 @@ class SitlCounters:
     clock_ratio_max: float = 0.0
 
 
+def _yield() -> None:
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_yield()
+
+
 class BetaflightSitl:
     """The UDP link to one Betaflight SITL, paced for its clock (module docstring).
 
@@ -522,6 +528,10 @@ class BetaflightSitl:
             self._tx.sendto(data, self.fdm_address)
         except OSError:
             self.counters.send_errors += 1
+        # Let SITL's receive thread, woken by this datagram, take it now: while this process
+        # computes the next tick on the same core, the scheduler may hold the thread back
+        # until the next packet queues behind it, and SITL's per-packet clock rate leaps.
+        _yield()
         wall = self._clock()  # after the send: the next packet's interval counts from here
         c = self.counters
         if self._epoch is None:

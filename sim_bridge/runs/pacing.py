@@ -9,13 +9,40 @@ for the jitter report; a tick that starts a whole period or more late is a misse
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["JitterReport", "LagWatch", "Pacer"]
+__all__ = ["JitterReport", "LagWatch", "Pacer", "timer_slack"]
+
+_PR_SET_TIMERSLACK = 29  # prctl(2)
+_PR_GET_TIMERSLACK = 30
+
+
+@contextlib.contextmanager
+def timer_slack(ns: int) -> Iterator[int | None]:
+    """Set the calling thread's timer slack to ``ns`` (how late Linux may end its sleeps;
+    50 µs by default; a child started meanwhile inherits it) and restore it afterwards.
+    Yields the slack that was in force, or None where prctl is not available (not Linux):
+    then nothing changes."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        before = int(libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    except (OSError, AttributeError):
+        yield None
+        return
+    if before < 0 or libc.prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
+        yield None
+        return
+    try:
+        yield before
+    finally:
+        libc.prctl(_PR_SET_TIMERSLACK, before, 0, 0, 0)
 
 
 @dataclass(frozen=True)

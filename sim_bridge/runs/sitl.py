@@ -17,8 +17,20 @@ SITL build at PATH (``make TARGET=SITL`` in a Betaflight tree gives
    clock. A working directory given with ``--sitl-dir`` keeps its ``eeprom.bin`` across runs
    (provisioned once); by default each run provisions a fresh temporary one.
 3. **The process**: started in the working directory with its output line-buffered into
-   ``sitl.log`` there, waited for until its MSP port accepts, stopped (SIGTERM, then SIGKILL)
-   when the flight ends, whatever its outcome.
+   ``sitl.log`` there, with a timer slack of :data:`SITL_TIMER_SLACK_NS` (below), waited for
+   until its MSP port accepts, stopped (SIGTERM, then SIGKILL) when the flight ends, whatever
+   its outcome.
+
+Why the timer slack: SITL's main loop is ``scheduler(); delayMicroseconds_real(50)`` (its
+``main.c``), and Linux lets a normal thread's ``nanosleep`` end up to its timer slack (50 µs
+by default, inherited from the parent) late. A loop of about 110 µs against 4.5's 8 kHz
+virtual gyro (125 µs; master's SITL runs it at 1 kHz) leaves the scheduler almost no room
+after the gyro, filter and PID tasks, and its other tasks starve: measured here with
+Betaflight's ``tasks`` command on 4.5.5 SITL, SERIAL ran at 21–24 Hz (of 100), ATTITUDE at
+29–31 Hz, ACC at 240–281 Hz (of 1000) — the MSP link then answers some 20 requests a second
+and the receiver times out. With a 1 µs slack the same binary ran SERIAL at 98–99 Hz,
+ATTITUDE at 99 Hz and ACC at 947 Hz. The slack is set for SITL only (the calling thread's
+is restored after the start).
 """
 
 from __future__ import annotations
@@ -31,15 +43,21 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TextIO
 
 from sim_bridge.fc.betaflight_sitl import MSP_UART, TCP_BASE_PORT
+from sim_bridge.runs.pacing import timer_slack
+
+SITL_TIMER_SLACK_NS = 1000
+"""The timer slack SITL is started with (ns; Linux's default is 50,000: module docstring)."""
 
 __all__ = [
     "CONFIG",
     "CONFIG_4_5",
     "IN_NAMESPACE_ENV",
+    "SITL_TIMER_SLACK_NS",
     "SitlError",
     "has_config_option",
     "private_network_command",
@@ -78,10 +96,13 @@ save
 DSHOT in SITL: arming refused with MOTOR_PROTOCOL), so PWM; ``serial 1 1 …`` puts MSP on
 UART2 (port identifier 1, function mask 1 = MSP)."""
 
+PIN_ENV = "CQ_SITL_PIN"  # "0": leave SITL's threads where the kernel puts them
 IN_NAMESPACE_ENV = "COREQUAD_SITL_NETNS"  # set in the re-executed run: already private
 CONFIG_FILE = "corequad-sitl.txt"
 EEPROM = "eeprom.bin"  # where SITL keeps its configuration (its working directory)
 START_TIMEOUT_S = 15.0
+START_ATTEMPTS = 3
+CLI_ENTER_TIMEOUT_S = 3.0
 
 
 class SitlError(Exception):
@@ -158,12 +179,10 @@ def provision_over_cli(binary: str | os.PathLike[str], workdir: str | os.PathLik
     (wd / CONFIG_FILE).write_text(CONFIG_4_5, encoding="utf-8")
     transcript: list[str] = []
     with (wd / "provision.log").open("w", encoding="utf-8") as log:
-        proc = subprocess.Popen([str(exe)], cwd=wd, stdout=log, stderr=subprocess.STDOUT)
+        proc, cli, greeting = _start_answering([str(exe)], wd, log, _cli_enter)
         try:
-            _wait_for_port(TCP_BASE_PORT + MSP_UART, proc, START_TIMEOUT_S)
-            time.sleep(0.2)  # the port check was a client of its own: let SITL drop it
-            with socket.create_connection(("127.0.0.1", TCP_BASE_PORT + MSP_UART), 5.0) as cli:
-                transcript.append(_cli_exchange(cli, "#"))
+            with cli:
+                transcript.append(greeting)
                 for line in CONFIG_4_5.splitlines():
                     if not line.strip() or line.startswith("#"):
                         continue
@@ -190,6 +209,72 @@ def provision_over_cli(binary: str | os.PathLike[str], workdir: str | os.PathLik
     if not eeprom.is_file():
         raise SitlError(f"SITL's CLI did not save {eeprom}")
     return eeprom
+
+
+def _cli_enter() -> tuple[socket.socket, str]:
+    """A connection to UART1 in CLI mode and what "#" was answered with, or
+    :class:`SitlError`."""
+    sock = _connect_uart1()
+    try:
+        return sock, _cli_exchange(sock, "#", timeout_s=CLI_ENTER_TIMEOUT_S)
+    except (SitlError, OSError):
+        sock.close()
+        raise SitlError("SITL's CLI did not answer '#'") from None
+
+
+def _msp_answers() -> tuple[socket.socket, str]:
+    """A connection to UART1 that answered MSP_API_VERSION, or :class:`SitlError`."""
+    from protocol import msp
+
+    sock = _connect_uart1()
+    parser = msp.MspParser(msp.DIR_REPLY + msp.DIR_ERROR)
+    try:
+        sock.sendall(msp.encode_request(msp.MSP_API_VERSION))
+        deadline = time.monotonic() + CLI_ENTER_TIMEOUT_S
+        while (left := deadline - time.monotonic()) > 0:
+            sock.settimeout(left)
+            try:
+                data = sock.recv(4096)
+            except TimeoutError:
+                break
+            if not data:
+                break
+            if list(parser.feed(data)):
+                return sock, ""
+    except OSError:
+        pass
+    sock.close()
+    raise SitlError("SITL's MSP port did not answer MSP_API_VERSION")
+
+
+def _connect_uart1() -> socket.socket:
+    time.sleep(0.2)  # the previous client (the port check): let SITL drop it
+    return socket.create_connection(("127.0.0.1", TCP_BASE_PORT + MSP_UART), 5.0)
+
+
+def _start_answering(
+    cmd: list[str], wd: Path, log: TextIO, probe: Callable[[], tuple[socket.socket, str]]
+) -> tuple[subprocess.Popen, socket.socket, str]:
+    """Start SITL until its UART1 answers ``probe``; the process, the probe's connection
+    and what it said. Now and then a 4.5.5 SITL listens on TCP 5761 and never takes a
+    connection there (its log stops at "bind port 5761 for UART1", no "New connection";
+    measured: 1 in 8 provisioning starts, 2 of 12 benchmark runs); a start whose UART1 does
+    not answer is stopped and SITL started again, up to :data:`START_ATTEMPTS` times. Why
+    SITL's TCP thread misses the socket was not found (its ``dyad`` streams are created on
+    the main thread and polled on the TCP thread without a lock)."""
+    why = ""
+    for attempt in range(1, START_ATTEMPTS + 1):
+        proc = _start(cmd, wd, log)
+        try:
+            _wait_for_port(TCP_BASE_PORT + MSP_UART, proc, START_TIMEOUT_S)
+            return (proc, *probe())
+        except SitlError as exc:
+            why = str(exc)
+            log.write(f"\n# corequad: start {attempt}: {why}; SITL stopped\n")
+            log.flush()
+            proc.kill()
+            proc.wait(5)
+    raise SitlError(f"{why} ({START_ATTEMPTS} starts tried)")
 
 
 def _cli_save(sock: socket.socket, timeout_s: float = 10.0) -> str:
@@ -231,6 +316,13 @@ def _cli_exchange(sock: socket.socket, line: str, timeout_s: float = 5.0) -> str
     return out.decode("ascii", "replace")
 
 
+def _start(cmd: list[str], wd: Path, log) -> subprocess.Popen:
+    """Start SITL in ``wd`` with its output to ``log``, with a timer slack of
+    :data:`SITL_TIMER_SLACK_NS` (module docstring)."""
+    with timer_slack(SITL_TIMER_SLACK_NS):
+        return subprocess.Popen(cmd, cwd=wd, stdout=log, stderr=subprocess.STDOUT)
+
+
 def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -260,10 +352,11 @@ def running_sitl(binary: str | os.PathLike[str],
         stdbuf = shutil.which("stdbuf")
         cmd = [stdbuf, "-oL", str(exe)] if stdbuf else [str(exe)]
         log = stack.enter_context((wd / "sitl.log").open("w", encoding="utf-8"))
-        proc = subprocess.Popen(cmd, cwd=wd, stdout=log, stderr=subprocess.STDOUT)
+        proc, probe, _ = _start_answering(cmd, wd, log, _msp_answers)
         try:
-            # the last connection check is itself a client the SITL UART takes and drops
-            _wait_for_port(TCP_BASE_PORT + MSP_UART, proc, START_TIMEOUT_S)
+            probe.close()  # the probe is a client the SITL UART takes and drops
+            if os.environ.get(PIN_ENV, "1") != "0":
+                stack.enter_context(_main_thread_alone(proc.pid, log))
             time.sleep(0.2)
             yield wd
         finally:
@@ -273,6 +366,48 @@ def running_sitl(binary: str | os.PathLike[str],
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5)
+
+
+@contextlib.contextmanager
+def _main_thread_alone(pid: int, log: TextIO) -> Iterator[None]:
+    """SITL's main thread on a core of its own, its other threads and this process on the
+    rest, while the flight runs (Linux, two cores or more; else nothing changes).
+
+    SITL sets its clock rate from each state packet as Δsim over the wall time since the
+    previous one (module docstring of ``sim_bridge.fc.betaflight_sitl``): two packets its
+    UDP thread reads back to back — because that thread waited for a core while a packet
+    queued — give a rate of hundreds, and SITL's clock leaps by as much as a second before
+    the next packet. 4.5's main thread runs its 8 kHz gyro loop without pause, so on two
+    cores the UDP thread waits behind it and the bridge (measured: SITL's clock p99 1.46 and
+    1.49 in 2 of 6 square runs, a disarm in the air in one); with the main thread alone on
+    its core the UDP thread wakes on the bridge's core, where the bridge has just sent the
+    packet and sleeps."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        yield
+        return
+    main, rest = {cpus[-1]}, set(cpus[:-1])
+    ours = [int(t) for t in os.listdir("/proc/self/task")]
+    before = {t: os.sched_getaffinity(t) for t in ours}
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), main if int(tid) == pid else rest)
+        for tid in ours:
+            os.sched_setaffinity(tid, rest)
+        log.write(f"\n# corequad: SITL's main thread on CPU {cpus[-1]}, the rest on "
+                  f"{sorted(rest)}\n")  # fmt: skip
+        log.flush()
+    except OSError as exc:
+        log.write(f"\n# corequad: CPU affinity not set ({exc})\n")
+    try:
+        yield
+    finally:
+        for tid, mask in before.items():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, mask)
 
 
 def reexec_in_private_network(argv: Sequence[str]) -> int:

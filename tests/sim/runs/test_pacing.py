@@ -1,9 +1,15 @@
 """The real-time pacer on a scripted clock: absolute deadlines (no drift after a late tick),
 sleep then spin, lateness and missed ticks counted."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
-from sim_bridge.runs.pacing import Pacer
+from sim_bridge.runs.pacing import Pacer, timer_slack
+
+SLACK = Path("/proc/self/timerslack_ns")  # the main thread's: pytest runs tests there
 
 
 class FakeTime:
@@ -81,3 +87,20 @@ def test_the_lag_watch_warns_while_behind_and_says_when_caught_up():
     assert "4.0 s behind real time after 15 s simulated" in said[1]
     assert said[2] == "30 drones: back in real time after 20 s simulated"
     assert watch.warnings == 2 and watch.worst_ns == 4_000_000_000
+
+
+@pytest.mark.skipif(not SLACK.exists(), reason="Linux's per-thread timer slack only")
+def test_timer_slack_is_inherited_by_a_child_and_restored():
+    """Betaflight SITL's main loop sleeps 50 µs per turn; with Linux's default 50 µs slack it
+    sleeps about twice that and 4.5's scheduler starves (sim_bridge/runs/sitl.py). A child
+    started inside ``timer_slack`` runs with the lower slack; the caller's comes back."""
+    before = int(SLACK.read_text())
+    read = "print(open('/proc/self/timerslack_ns').read())"
+    with timer_slack(1000) as previous:
+        assert previous == before
+        assert int(SLACK.read_text()) == 1000
+        child = subprocess.run([sys.executable, "-c", read], capture_output=True, text=True)
+    assert int(child.stdout) == 1000
+    assert int(SLACK.read_text()) == before
+    plain = subprocess.run([sys.executable, "-c", read], capture_output=True, text=True)
+    assert int(plain.stdout) == before
