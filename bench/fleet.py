@@ -15,12 +15,23 @@ hovering at 2 m; real-time factor against the number of drones. In real time the
 needs the ground station and the pacer's margin, so the largest fleet is the largest N whose
 factor is at least 1.25.
 
-    python bench/fleet.py [--rounds 40]
+Real time in worker processes (``--realtime``): ``corequad-sim sil --fleet N --workers W``
+as the user runs it, in real time for ``--seconds`` of simulated time, with a ground station
+in this process that arms every drone and takes it off to 2 m through the relay (as an
+operator would) and keeps the link; then each process's report: its ticks, p99 lateness and
+missed ticks (a tick that started a whole period late), and whether it warned that it fell
+behind. The largest N whose every process missed no tick, beside the same N in one process
+(the peer).
+
+    python bench/fleet.py [--rounds 40] [--realtime 8 12 16 18] [--workers 2] [--seconds 40]
 """
 
 from __future__ import annotations
 
 import argparse
+import re
+import socket
+import subprocess
 import sys
 import threading
 import time
@@ -112,11 +123,111 @@ def hover_rtf(drones: int, seconds: float = 4.0) -> float:
         sim.close()
 
 
+_REPORT = re.compile(r"(?:drones? (\d+)(?:–(\d+))?: )?stopped after ([\d.]+) s; tick jitter "
+                     r"p99 ([\d.]+) µs, (\d+) missed ticks")  # fmt: skip
+
+
+def realtime_fleet(drones: int, workers: int, seconds: float) -> dict:
+    """``sil --fleet drones --workers workers`` in real time, flown up by a ground station
+    here; each process's (drones, ticks, p99 µs, missed ticks), the lag warnings, and how
+    many drones reached 1.5 m."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "sim_bridge.cli", "sil", "--fleet", str(drones), "--insecure",
+           "--workers", str(workers), "--serial", f"tcp-listen://127.0.0.1:{port}",
+           "--duration", str(seconds), "--set", "cmd.link_loss_land_ms=600000"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        lines.extend(line.rstrip() for line in proc.stdout)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60
+    while not any("drones on the ground" in line for line in lines):
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            raise RuntimeError(f"{drones} drones did not start: {lines[-3:]}")
+        time.sleep(0.1)
+    key = fp.FleetKey.insecure()
+    gs = GroundStation(RelayLink(f"socket://127.0.0.1:{port}"), Fleet(key))
+    airborne = 0
+    try:
+        gs.open()
+        ids = list(range(1, drones + 1))
+        ready = gs.run_until(lambda: gs.fleet.known() == ids and all(
+            d.health == 0 and (d.gnss_fix or 0) >= 3 for d in gs.fleet.drones.values()),
+            seconds / 2)  # fmt: skip
+        if ready:
+            arm = gs.command(fp.Command.arm(), ids)
+            gs.run_until(lambda: arm.done, 10.0)
+            takeoff = gs.command(fp.Command.takeoff(2000), ids)
+            gs.run_until(lambda: takeoff.done, 10.0)
+        while proc.poll() is None:
+            gs.step(0.05)
+            if gs.fleet.drones:
+                airborne = max(airborne, sum((d.altitude_m or 0.0) > 1.5
+                                             for d in gs.fleet.drones.values()))  # fmt: skip
+    finally:
+        gs.close()
+        proc.wait(60)
+        reader.join(5)
+    shares = []
+    for line in lines:
+        m = _REPORT.search(line)
+        if m:
+            first = int(m.group(1) or 1)
+            last = int(m.group(2) or m.group(1) or drones)
+            shares.append((last - first + 1, float(m.group(3)) * 1000, float(m.group(4)),
+                           int(m.group(5))))  # fmt: skip
+    return {
+        "shares": shares,
+        "warnings": sum("behind real time" in line for line in lines),
+        "airborne": airborne,
+    }
+
+
+def realtime_table(sizes: list[int], workers: int, seconds: float) -> None:
+    print(f"\nreal time, {workers} worker processes, {seconds:g} s simulated, a ground station "
+          "flying them:")  # fmt: skip
+    held = []
+    for n in sizes:
+        r = realtime_fleet(n, min(workers, n), seconds)
+        missed = sum(s[3] for s in r["shares"])
+        parts = ", ".join(f"{s[0]} drones: p99 {s[2]:.0f} µs, {s[3]} missed"
+                          for s in r["shares"])  # fmt: skip
+        print(f"  {n:2d} drones: {parts}; lag warnings {r['warnings']}; "
+              f"airborne {r['airborne']}/{n}", flush=True)  # fmt: skip
+        if missed == 0 and r["warnings"] == 0 and r["shares"]:
+            held.append(n)
+    if not held:
+        print("  no size kept every tick on time")
+        return
+    largest = max(held)
+    one = realtime_fleet(largest, 1, seconds)
+    missed_one = sum(s[3] for s in one["shares"])
+    ticks_one = sum(s[1] for s in one["shares"]) or 1.0
+    print(f"  largest fleet with every tick on time in {workers} processes: {largest} drones; "
+          f"the same {largest} in one process (peer): {missed_one} missed ticks of "
+          f"{ticks_one:.0f} ({100 * missed_one / ticks_one:.1f} %), lag warnings "
+          f"{one['warnings']}")  # fmt: skip
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=40, help="PING rounds per loss setting")
+    ap.add_argument("--realtime", type=int, nargs="*", metavar="N",
+                    help="only these real-time sizes, in worker processes")  # fmt: skip
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=40.0)
     args = ap.parse_args()
     print(f"python {sys.version.split()[0]}")
+    if args.realtime:
+        realtime_table(args.realtime, args.workers, args.seconds)
+        return 0
     results = {}
     for loss in (0.0, 0.3):
         for via in ("direct", "service"):

@@ -152,6 +152,7 @@ _ALL = [
     _p("cmd.link_loss_land_ms", 10_000, "ms", 0, 600_000, "chosen: hold, then land"),
     _p("cmd.gnss_timeout_ms", 1000, "ms", 100, 60_000, "chosen: 10 missed 10 Hz fixes"),
     _p("batt.source", 1, "enum", 0, 1, "1: the FC's voltage (0 V there: no sensor); 0: none"),
+    _p("batt.cells", 2, "cells", 1, 6, "2S Li-Po (§2.3.7): the percent in TELEMETRY"),
     _p("cmd.battery_low_v", 6.8, "V", 0.0, 60.0, "2S Li-Po, 3.4 V/cell (§2.3.7)"),
     _p("cmd.battery_critical_v", 6.4, "V", 0.0, 60.0, "2S Li-Po, 3.2 V/cell (§2.3.7)"),
     _p("cmd.battery_debounce_ms", 2000, "ms", 0, 60_000, "chosen: sag under load"),

@@ -59,7 +59,9 @@ Telemetry sources (``fw`` is the ``firmware_ref.firmware.Firmware``):
 | gnss_fix, satellites      | the NEO-M8 driver's last fix (fix 0 while the driver is not |
 |                           | usable); without drivers: 3 if ``sensors.gnss_ok`` else 0,  |
 |                           | and 0 satellites                                          |
-| battery_percent           | 255 (unknown: the firmware has no battery model)          |
+| battery_percent           | ``firmware_ref.battery.pack_percent`` of battery_mv over  |
+|                           | ``batt.cells`` cells (the Li-Po resting curve); 255 with  |
+|                           | no reading, no sensor or ``batt.source`` 0                |
 | battery_mv                | ``fw.sensors.battery_v``                                  |
 | north/east/down_mm, v*_mm_s | ``fw.state`` pos_n/e/d, vel_n/e/d                        |
 | roll/pitch/yaw_cdeg       | ``fw.attitude`` roll, pitch, yaw (wrapped to ±180°)        |
@@ -82,6 +84,7 @@ from collections import Counter
 from typing import Any
 
 from firmware_ref import fixed as fx
+from firmware_ref.battery import pack_percent
 from firmware_ref.commander import FLEET_RESULT, LINK_NEVER
 from firmware_ref.hal import Nvs, Radio, RadioError
 from firmware_ref.params import Params
@@ -131,7 +134,6 @@ _HB_PERIOD_US = 1_000_000 // GROUND_HEARTBEAT_HZ
 _EXIST = "ESP_ERR_ESPNOW_EXIST"
 _UNKNOWN_RSSI = -128
 _UNKNOWN_QUALITY = 255
-_UNKNOWN_BATTERY = 255
 
 # RadioEndpoint.stats keys besides fleet.REJECT_REASONS (those count rejections, and for
 # commands the freshness refusals answered STALE_COMMAND). Each received frame counts once
@@ -204,6 +206,7 @@ class RadioEndpoint:
         self.link_rx_us = LINK_NEVER
         self._now = 0
         self._tlm_period = 1_000_000 // int(params["fleet.telemetry_hz"])
+        self._cells = int(params["batt.cells"]) if int(params["batt.source"]) else 0
         self._hb_period = 1_000_000 // int(params["fleet.heartbeat_hz"])
         self._next_tlm: int | None = None  # the first update sends both
         self._next_hb: int | None = None
@@ -463,7 +466,7 @@ class RadioEndpoint:
             mode=_clamp(int(fw.commander.mode), 0, 255),
             gnss_fix=fix_type,
             satellites=satellites,
-            battery_percent=_UNKNOWN_BATTERY,
+            battery_percent=pack_percent(_milli(sensors.battery_v), self._cells),
             battery_mv=_clamp(_milli(sensors.battery_v), 0, 0xFFFF),
             north_mm=_milli(st.pos_n),
             east_mm=_milli(st.pos_e),

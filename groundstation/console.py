@@ -42,7 +42,7 @@ from textual.timer import Timer
 from textual.widgets import DataTable, Footer, Input, RichLog, Static
 
 from groundstation import commands
-from groundstation.diagnosis import problem_kind, problems
+from groundstation.diagnosis import problem_kind
 from groundstation.fleet import (
     AIRBORNE_MODES,
     DEFAULT_TIMEOUT_S,
@@ -57,7 +57,8 @@ from groundstation.link import (
     GroundStation,
     LinkEvent,
 )
-from groundstation.service import FleetService, ServiceError
+from groundstation.remote import RemoteGroundStation, ServiceLost
+from groundstation.service import FleetService, ServiceError, format_address
 from groundstation.session import (
     PROG,
     Session,
@@ -65,7 +66,8 @@ from groundstation.session import (
     SessionOptions,
     add_service_options,
     add_session_options,
-    refuse_if_served,
+    default_service_address,
+    service_running,
     start_service,
 )
 from protocol import fleet as fp
@@ -424,6 +426,11 @@ _COLUMNS = (  # key, title
     ("heard", "HEARD"),
     ("health", "HEALTH"),
 )
+_COMPACT_TITLES = {"position": "N/E/D m", "altitude": "ALT", "battery": "BATT"}
+COMPACT_BELOW_COLS = 100
+"""Narrower than this (an 80×24 terminal) the table is compact: one decimal for positions,
+the battery as its percent (its voltage while the percent is unknown), no units in the cells,
+so that a row of every column fits 80 columns."""
 _STYLES = {
     "error": "bold red",
     "warning": "yellow",
@@ -501,6 +508,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
         # take-offs waiting for their drones to arm: (ARM handle, TAKEOFF, already armed)
         self._after_arm: list[tuple[CommandHandle, fp.Command, list[int]]] = []
         self._table_rows: set[int] = set()
+        self._compact: bool | None = None  # the table's layout, chosen by the width
         self._console_timers: list[Timer] = []
         self._loop_error_at = -math.inf
         gs.add_listener(self._on_event)
@@ -521,15 +529,19 @@ class ConsoleApp(App[int], inherit_bindings=False):
         yield Footer()
 
     def on_mount(self) -> None:
-        table = self.query_one("#drones", DataTable)
-        for key, title in _COLUMNS:
-            table.add_column(title, key=key)
+        self._layout_table()
         self.query_one(CommandLine).focus()
         fleet = self.gs.fleet
         self.say(
             f"port {self.gs.link.port}, fleet 0x{fleet.key.fleet_id:08x}, epoch {fleet.epoch}; "
             f"{ABORT_KEY.upper()} aborts all drones; type help for the commands"
         )
+        if isinstance(self.gs, RemoteGroundStation):
+            self.say(
+                f"a client of the corequad-gs service at {format_address(self.gs.address)}: "
+                "it holds the link, and the drones keep it when this console quits",
+                "hint",
+            )
         if fleet.key.is_insecure:
             self.say(
                 "INSECURE: the published all-zero fleet key; anyone can command this fleet",
@@ -540,6 +552,18 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self.set_interval(self.refresh_interval, self.refresh_view),
         ]
         self.refresh_view()
+
+    def _narrow(self) -> bool:
+        return self.size.width < COMPACT_BELOW_COLS
+
+    def _layout_table(self) -> None:
+        """(Re)make the table's columns for the terminal's width (:data:`COMPACT_BELOW_COLS`)."""
+        table = self.query_one("#drones", DataTable)
+        self._compact = self._narrow()
+        table.clear(columns=True)
+        self._table_rows.clear()
+        for key, title in _COLUMNS:
+            table.add_column(_COMPACT_TITLES.get(key, title) if self._compact else title, key=key)
 
     def on_unmount(self) -> None:
         for timer in self._console_timers:
@@ -728,6 +752,8 @@ class ConsoleApp(App[int], inherit_bindings=False):
             if state.mode in AIRBORNE_MODES and not state.silent
         ]  # fmt: skip
         now = time.monotonic()
+        if isinstance(self.gs, RemoteGroundStation):
+            flying = []  # the service holds their link: they fly on without the console
         if flying and (self._quit_asked is None or now - self._quit_asked > QUIT_CONFIRM_S):
             self._quit_asked = now
             self.say(
@@ -783,9 +809,11 @@ class ConsoleApp(App[int], inherit_bindings=False):
         return bool(row["silent"]) or row["last_heard_s"] > self.stale_after
 
     @staticmethod
-    def _cells(row: dict[str, Any]) -> dict[str, str]:
+    def _cells(row: dict[str, Any], compact: bool = False) -> dict[str, str]:
         # one frame for the fleet (from the first drone's home) where the homes are known
         pos = row.get("fleet_position_ned_m") or row["position_ned_m"]
+        if compact:
+            return ConsoleApp._compact_cells(row, pos)
         battery = "-"
         if row["battery_v"] is not None:
             battery = f"{row['battery_v']:.2f} V"
@@ -810,6 +838,29 @@ class ConsoleApp(App[int], inherit_bindings=False):
             "health": ",".join(row["health"]) or "ok",
         }
 
+    @staticmethod
+    def _compact_cells(row: dict[str, Any], pos: Any) -> dict[str, str]:
+        battery = "-"
+        if row["battery_percent"] is not None:
+            battery = f"{row['battery_percent']}%"
+        elif row["battery_v"] is not None:
+            battery = f"{row['battery_v']:.2f}V"
+        fix = row["gnss_fix"]
+        gnss = "-" if fix is None else f"{fp.GNSS_FIX_NAMES.get(fix, str(fix))} {row['satellites']}"
+        link = f"{row['link_quality']}"
+        link += "%" if row["drone_link_quality"] is None else f"/{row['drone_link_quality']}%"
+        return {
+            "id": str(row["id"]),
+            "mode": row["mode"] or "-",
+            "position": "-" if pos is None else "/".join(f"{v:.1f}" for v in pos),
+            "altitude": _fmt(row["altitude_m"]),
+            "battery": battery,
+            "gnss": gnss,
+            "link": link,
+            "heard": f"{row['last_heard_s']:.1f}s",
+            "health": ",".join(row["health"]) or "ok",
+        }
+
     def refresh_view(self) -> None:
         """Redraw the drone table and the status line from the fleet (the timer does this
         every ``refresh_interval``)."""
@@ -818,13 +869,15 @@ class ConsoleApp(App[int], inherit_bindings=False):
             status = self.query_one("#status", Static)
         except NoMatches:  # the app is closing: its widgets went before a timer's last call
             return
+        if self._compact is not None and self._compact != self._narrow():
+            self._layout_table()  # the terminal was resized across COMPACT_BELOW_COLS
         now = self.gs.clock()
         added = False
         for row in self.gs.fleet.table(now):
             stale = self._stale(row)
-            cells: dict[str, Any] = dict(self._cells(row))
+            cells: dict[str, Any] = dict(self._cells(row, bool(self._compact)))
             if stale:
-                cells["heard"] = f"STALE {cells['heard']}"
+                cells["heard"] = "STALE" if self._compact else f"STALE {cells['heard']}"
                 cells = {k: Text(v, style="dim") for k, v in cells.items()}
                 cells["heard"] = Text(str(cells["heard"]), style="bold red")
             elif row["health"]:
@@ -843,7 +896,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
             self._table_rows.discard(gone)
         if added:
             table.sort("id")
-        self._problems = problems(self.gs.fleet, self.gs.link)
+        self._problems = self.gs.problems()
         for problem in self._problems:
             if problem_kind(problem) not in self._problems_said:  # once per kind of problem
                 self._problems_said.add(problem_kind(problem))
@@ -948,21 +1001,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class ConsoleSession:
-    """The session of one console run (``groundstation.session.Session``: key, epoch, fleet
-    log, link and fleet) with the console's timing (see :func:`open_session`).
-    ``close(code)`` writes ``session_end`` and closes the link and the log (idempotent)."""
+    """What one console run drives (see :func:`open_session`): a session of its own
+    (``groundstation.session.Session``: key, epoch, fleet log, link and fleet, and the
+    in-process service for other tools), or a running service's ground station as its
+    client (``remote``). ``close(code)`` ends it (idempotent)."""
 
     def __init__(
         self,
-        session: Session,
+        session: Session | None,
         *,
         command_timeout: float,
         stale_after: float,
         service: FleetService | None = None,
+        remote: RemoteGroundStation | None = None,
     ) -> None:
+        if (session is None) == (remote is None):
+            raise ValueError("a console session has either a session or a remote service")
         self.session = session
-        self.gs = session.gs
-        self.log = session.log
+        self.remote = remote
+        self.gs: GroundStation | RemoteGroundStation = session.gs if session else remote  # type: ignore[assignment,union-attr]
+        self.log = session.log if session else remote.log  # type: ignore[union-attr]
         self.command_timeout = command_timeout
         self.stale_after = stale_after
         self.service = service
@@ -972,12 +1030,16 @@ class ConsoleSession:
         kwargs.setdefault("command_timeout", self.command_timeout)
         kwargs.setdefault("stale_after", self.stale_after)
         kwargs.setdefault("service", self.service)
-        return ConsoleApp(self.gs, **kwargs)
+        return ConsoleApp(self.gs, **kwargs)  # type: ignore[arg-type]
 
     def close(self, code: int = 0) -> None:
         if self.service is not None:
             self.service.close("the console quit")
-        self.session.close(code)
+            self.service = None
+        if self.session is not None:
+            self.session.close(code)
+        if self.remote is not None:
+            self.remote.close()
 
     def __enter__(self) -> ConsoleSession:
         return self
@@ -987,11 +1049,21 @@ class ConsoleSession:
 
 
 def open_session(args: argparse.Namespace) -> ConsoleSession:
-    """Load the key (``--key`` or ``--insecure``; neither is refused), reserve the epoch,
-    open the fleet log (``session_start``) and the link. :class:`ConsoleError` if any of
-    that fails."""
+    """With a ``corequad-gs serve`` running at ``--service``: its client. Otherwise load the
+    key (``--key`` or ``--insecure``; neither is refused), reserve the epoch, open the fleet
+    log (``session_start``) and the link, and serve other tools while the console runs
+    (``--no-service``: open the port even beside a service, serve nothing).
+    :class:`ConsoleError` if any of that fails."""
+    address = getattr(args, "service", None) or default_service_address()
+    if not getattr(args, "no_service", False) and service_running(address):
+        try:
+            remote = RemoteGroundStation(address, "console")
+        except ServiceLost as exc:
+            raise ConsoleError(str(exc), 1) from None
+        return ConsoleSession(
+            None, command_timeout=args.timeout, stale_after=args.stale, remote=remote
+        )
     try:
-        refuse_if_served(args, "console")
         session = Session(
             SessionOptions.from_args(args),
             "console",

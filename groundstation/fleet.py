@@ -573,6 +573,23 @@ class DroneResult:
             "text": self.describe(),
         }
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DroneResult:
+        """The result :meth:`as_dict` wrote (as the service sends it to its clients)."""
+        out = cls(int(data["drone"]))
+        out.status = str(data["status"])
+        name = data.get("result")
+        if name is not None:
+            codes = {v: k for k, v in fp.RESULT_NAMES.items()}
+            out.result = codes.get(name)
+            if out.result is None and str(name).startswith("RESULT_"):
+                out.result = int(str(name)[len("RESULT_") :])
+        out.detail = int(data.get("detail") or 0)
+        out.attempts = int(data.get("attempts") or 0)
+        out.rtt_s = data.get("rtt_s")
+        out.reason = str(data.get("reason") or "")
+        return out
+
     def __repr__(self) -> str:
         return f"DroneResult(drone={self.drone}, {self.describe()})"
 

@@ -48,6 +48,14 @@ Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
   UNSUPPORTED.
 - SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with a position → fleet GOTO (the
   drone's home frame, as LOCAL_POSITION_NED); it has no COMMAND_ACK: a refusal is a STATUSTEXT.
+- A geodetic goto → fleet GOTO to the point's NED offset from the drone's home
+  (:func:`geodetic_to_ned`), altitude above home (MAV_FRAME_GLOBAL_RELATIVE_ALT[_INT]) or
+  above mean sea level (MAV_FRAME_GLOBAL[_INT]); without a home yet it is refused
+  (TEMPORARILY_REJECTED), other frames DENIED. As ArduCopter takes it: COMMAND_INT
+  MAV_CMD_DO_REPOSITION (x, y degE7, z m; COMMAND_ACK; in a COMMAND_LONG:
+  MAV_RESULT_COMMAND_INT_ONLY), SET_POSITION_TARGET_GLOBAL_INT with a position (no ACK),
+  and MISSION_ITEM_INT with ``current`` 2, the "guided-mode waypoint" MAVProxy's ``guided
+  LAT LON ALT`` sends (answered with MISSION_ACK, ACCEPTED or ERROR, after the drone's ACK).
 - MAV_CMD_REQUEST_MESSAGE for AUTOPILOT_VERSION (148) or HOME_POSITION (242),
   MAV_CMD_GET_HOME_POSITION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES → the message, then
   ACCEPTED (HOME_POSITION: TEMPORARILY_REJECTED while the drone has no home).
@@ -103,7 +111,7 @@ from typing import Any, BinaryIO
 from pymavlink.dialects.v20 import common as mavlink2
 
 from firmware_ref.params import PARAMS
-from groundstation.diagnosis import problem_kind, problems
+from groundstation.diagnosis import problem_kind
 from groundstation.fleet import (
     ACKED,
     DEFAULT_TIMEOUT_S,
@@ -116,7 +124,8 @@ from groundstation.fleet import (
     result_name,
 )
 from groundstation.link import GroundStation
-from groundstation.service import FleetService, ServiceError
+from groundstation.remote import RemoteGroundStation, ServiceLost
+from groundstation.service import FleetService, ServiceError, format_address
 from groundstation.session import (
     PROG,
     Session,
@@ -124,8 +133,9 @@ from groundstation.session import (
     SessionOptions,
     add_service_options,
     add_session_options,
+    default_service_address,
     on_sigterm,
-    refuse_if_served,
+    service_running,
     start_service,
 )
 from protocol import fleet as fp
@@ -310,6 +320,59 @@ def ned_to_geodetic(
     return max(-90.0, min(90.0, lat)), lon, home_alt_m - down_m
 
 
+def geodetic_to_ned(
+    home: tuple[float, float, float], lat_deg: float, lon_deg: float, alt_m: float
+) -> tuple[float, float, float]:
+    """The inverse of :func:`ned_to_geodetic`: (north, east, down) m of the point at
+    ``lat_deg``/``lon_deg`` and ``alt_m`` (above mean sea level) from ``home`` (lat °, lon °,
+    height m), with the same radii of curvature; the longitude difference is taken the short
+    way round (across ±180°)."""
+    home_lat, home_lon, home_alt = home
+    for name, value in (("lat_deg", lat_deg), ("lon_deg", lon_deg), ("alt_m", alt_m)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if not -90 <= lat_deg <= 90:
+        raise ValueError(f"lat_deg: {lat_deg!r} is outside -90..90")
+    phi = math.radians(home_lat)
+    sin_phi = math.sin(phi)
+    w = math.sqrt(1 - WGS84_E2 * sin_phi * sin_phi)
+    meridian = WGS84_A * (1 - WGS84_E2) / w**3 + home_alt
+    normal = WGS84_A / w + home_alt
+    north = math.radians(lat_deg - home_lat) * meridian
+    d_lon = (lon_deg - home_lon + 180.0) % 360.0 - 180.0
+    east = math.radians(d_lon) * normal * math.cos(phi)
+    return north, east, home_alt - alt_m
+
+
+def global_goto(
+    drone: DroneState | None, frame: int, lat_e7: int, lon_e7: int, alt_m: float
+) -> fp.Command | int:
+    """The fleet GOTO to a geodetic point in MAVLink ``frame`` (module doc), or the
+    MAV_RESULT to answer at once."""
+    if frame in _ABOVE_HOME:
+        above_home = True
+    elif frame in _ABOVE_MSL:
+        above_home = False
+    else:
+        return mavlink2.MAV_RESULT_DENIED
+    home = None if drone is None else drone.home
+    if home is None:
+        return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+    if not math.isfinite(alt_m) or not (-900_000_000 <= lat_e7 <= 900_000_000):
+        return mavlink2.MAV_RESULT_DENIED
+    msl = home[2] + alt_m if above_home else alt_m
+    try:
+        north, east, down = geodetic_to_ned(home, lat_e7 / 1e7, lon_e7 / 1e7, msl)
+    except ValueError:
+        return mavlink2.MAV_RESULT_DENIED
+    values = [round(v * 1000) for v in (north, east, down)]
+    if not all(-0x80000000 <= v <= 0x7FFFFFFF for v in values):
+        return mavlink2.MAV_RESULT_DENIED
+    return fp.Command.goto(*values)
+
+
 # -- what each system sends -----------------------------------------------------------------
 
 
@@ -374,7 +437,8 @@ def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage
             onboard_control_sensors_present=_SENSORS_PRESENT,
             onboard_control_sensors_enabled=_SENSORS_PRESENT,
             onboard_control_sensors_health=_SENSORS_PRESENT & ~faulted,
-            voltage_battery=min(t.battery_mv, mav.UINT16_MAX - 1),
+            # 0 mV: no reading or no sensor, sent as MAVLink's "unknown" (UINT16_MAX)
+            voltage_battery=min(t.battery_mv, mav.UINT16_MAX - 1) or None,
             battery_remaining=drone.battery_percent,
             drop_rate_comm=(100 - drone.link_quality(now)) * 100,
         )
@@ -508,10 +572,16 @@ class _Request:
     drone: int
     handle: CommandHandle
     ack: bool = True  # answer with COMMAND_ACK (SET_MODE, SET_POSITION_TARGET_*: none)
+    mission_ack: bool = False  # answer with MISSION_ACK (a guided-mode MISSION_ITEM_INT)
 
 
 _HANDLED = frozenset({"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "PARAM_REQUEST_LIST",
-                      "PARAM_REQUEST_READ", "SET_POSITION_TARGET_LOCAL_NED"})  # fmt: skip
+                      "PARAM_REQUEST_READ", "SET_POSITION_TARGET_LOCAL_NED",
+                      "SET_POSITION_TARGET_GLOBAL_INT", "MISSION_ITEM_INT"})  # fmt: skip
+_ABOVE_HOME = frozenset({mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                         mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})  # fmt: skip
+_ABOVE_MSL = frozenset({mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_GLOBAL_INT})
+GUIDED_WAYPOINT = 2  # MISSION_ITEM_INT.current: ArduPilot's "fly here now" (GUIDED)
 _REQUESTS = frozenset({mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_GET_HOME_POSITION,
                        mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})  # fmt: skip
 # SET_POSITION_TARGET_LOCAL_NED type_mask: ignore x, y, z (bits 0-2) / everything else
@@ -936,7 +1006,7 @@ class MavlinkGateway:
         """What is wrong with the link (a wrong key, garbage, a closed port), in the log and
         on the report, once per kind while it lasts."""
         now_kinds = set()
-        for problem in problems(self.fleet, self.gs.link):
+        for problem in self.gs.problems():
             kind = problem_kind(problem)
             now_kinds.add(kind)
             if kind not in self._problems_told:
@@ -992,7 +1062,19 @@ class MavlinkGateway:
         if name == "SET_POSITION_TARGET_LOCAL_NED":
             self._position_target(msg, drones, src, now)
             return
+        if name in ("SET_POSITION_TARGET_GLOBAL_INT", "MISSION_ITEM_INT"):
+            self._global_target(msg, drones, src, now)
+            return
         command = msg.command
+        if name == "COMMAND_INT" and command == mavlink2.MAV_CMD_DO_REPOSITION:
+            for drone in drones:
+                cmd = global_goto(self.fleet.drones.get(drone), msg.frame, msg.x, msg.y, msg.z)
+                self._goto_or_refuse(drone, src, command, cmd, msg, now)
+            return
+        if name == "COMMAND_LONG" and command == mavlink2.MAV_CMD_DO_REPOSITION:
+            for drone in drones:
+                self._ack(drone, src, command, mavlink2.MAV_RESULT_COMMAND_INT_ONLY, 0, now)
+            return
         if name == "COMMAND_INT":
             result = (
                 mavlink2.MAV_RESULT_COMMAND_LONG_ONLY
@@ -1106,6 +1188,10 @@ class MavlinkGateway:
             fleet_code = result.result if result.status == ACKED else 0
             if request.ack:
                 self._ack(request.drone, request.requester, request.command, code, fleet_code, now)
+            if request.mission_ack:
+                ok = code == mavlink2.MAV_RESULT_ACCEPTED
+                kind = mavlink2.MAV_MISSION_ACCEPTED if ok else mavlink2.MAV_MISSION_ERROR
+                self._mission_ack(request.drone, request.requester, kind, now)
             name = _cmd_name(request.command)
             if code != mavlink2.MAV_RESULT_ACCEPTED:
                 self._statustext(request.drone, f"{name} {_why(result)}", now)
@@ -1154,6 +1240,75 @@ class MavlinkGateway:
         cmd = fp.Command.goto(*(round(v * 1000) for v in values))
         key = struct.pack("<3f", *values) + b"\0" * 16
         self._track(cmd, drones, src, mavlink2.MAV_CMD_NAV_WAYPOINT, key, now, ack=False)
+
+    def _global_target(
+        self, msg: mav.MAVLinkMessage, drones: list[int], src: tuple[int, int], now: float
+    ) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT with a position (no ACK), or a guided-mode
+        MISSION_ITEM_INT (MISSION_ACK): a geodetic GOTO (module doc)."""
+        name = msg.get_type()
+        mission = name == "MISSION_ITEM_INT"
+        if mission:
+            if msg.current != GUIDED_WAYPOINT or msg.command != mavlink2.MAV_CMD_NAV_WAYPOINT:
+                for drone in drones:  # a mission upload: the fleet protocol has no missions
+                    self._mission_ack(drone, src, mavlink2.MAV_MISSION_UNSUPPORTED, now)
+                return
+            lat, lon, alt = msg.x, msg.y, msg.z
+        else:
+            if msg.type_mask & _POSITION_IGNORED:
+                for drone in drones:
+                    self._statustext(drone, f"{name}: only a position is supported", now)
+                return
+            lat, lon, alt = msg.lat_int, msg.lon_int, msg.alt
+        for drone in drones:
+            cmd = global_goto(self.fleet.drones.get(drone), msg.coordinate_frame if not mission
+                              else msg.frame, lat, lon, alt)  # fmt: skip
+            self._goto_or_refuse(drone, src, mavlink2.MAV_CMD_NAV_WAYPOINT, cmd, msg, now,
+                                 ack=False, mission_ack=mission)  # fmt: skip
+
+    def _goto_or_refuse(
+        self,
+        drone: int,
+        src: tuple[int, int],
+        command: int,
+        cmd: fp.Command | int,
+        msg: mav.MAVLinkMessage,
+        now: float,
+        *,
+        ack: bool = True,
+        mission_ack: bool = False,
+    ) -> None:
+        """Track a geodetic GOTO for one drone (each drone has its own home), or answer its
+        refusal at once as the message wants (COMMAND_ACK, MISSION_ACK or STATUSTEXT)."""
+        name = msg.get_type()
+        if isinstance(cmd, int):
+            if ack:
+                self._ack(drone, src, command, cmd, 0, now)
+            elif mission_ack:
+                self._mission_ack(drone, src, mavlink2.MAV_MISSION_ERROR, now)
+            why = "no home yet" if cmd == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED else (
+                "unsupported frame or point")  # fmt: skip
+            self._statustext(drone, f"{name}: {why}", now)
+            return
+        key = cmd.args  # the same target again joins the pending request
+        before = len(self.pending)
+        self._track(cmd, [drone], src, command, key, now, ack=ack)
+        if mission_ack:
+            for request in self.pending[before:]:
+                request.mission_ack = True
+
+    def _mission_ack(self, drone: int, requester: tuple[int, int], result: int, now: float) -> None:
+        self._send(
+            drone,
+            mav.make_message(
+                "MISSION_ACK",
+                target_system=requester[0],
+                target_component=requester[1],
+                type=result,
+                mission_type=mavlink2.MAV_MISSION_TYPE_MISSION,
+            ),
+            now,
+        )
 
     def _ack(
         self,
@@ -1281,28 +1436,54 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+def _connect_or_open(args: argparse.Namespace, prog: str) -> tuple[Any, Session | None]:
+    """The ground station the gateway drives: a running service's, as its client
+    (:class:`groundstation.remote.RemoteGroundStation`), or a session of its own
+    (``--no-service``, or no service runs). :class:`SessionError` if neither can be had."""
+    address = getattr(args, "service", None) or default_service_address()
+    if not getattr(args, "no_service", False) and service_running(address):
+        try:
+            remote = RemoteGroundStation(address, "gateway")
+        except ServiceLost as exc:
+            raise SessionError(str(exc)) from None
+        hello = remote.hello
+        print(
+            f"{prog}: a client of the corequad-gs service at {format_address(address)} "
+            f"(port {hello.get('port')}, fleet {hello.get('fleet_id')}); the service keeps "
+            "the link when the gateway stops",
+            flush=True,
+        )
+        return remote, None
+    session = Session(SessionOptions.from_args(args), "gateway")
+    return session.gs, session
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the gateway for parsed ``args`` (:func:`add_arguments`) until ``--duration``
-    passed or Ctrl-C (exit 0). Errors are one line on stderr: 2 for a bad command line
-    found late (no key), 1 for a failed job (port, endpoint or tlog cannot be opened)."""
+    passed or Ctrl-C (exit 0). With a ``corequad-gs serve`` running (``--service``) the
+    gateway is its client; otherwise it opens the relay's port and serves other tools
+    itself while it runs (``--no-service``: neither). Errors are one line on stderr: 2 for a
+    bad command line found late (no key), 1 for a failed job (port, endpoint or tlog cannot
+    be opened, the service went away)."""
     prog = f"{PROG} gateway"
     endpoints = list(args.mavlink or [MavlinkEndpoint(DEFAULT_MAVLINK_URL)])
     try:
-        refuse_if_served(args, "gateway")
-        session = Session(SessionOptions.from_args(args), "gateway")
+        gs, session = _connect_or_open(args, prog)
     except SessionError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    remote = gs if session is None else None
     code = 1
     gateway: MavlinkGateway | None = None
     service: FleetService | None = None
     previous_sigterm = on_sigterm(_interrupt)  # SIGTERM ends it as Ctrl-C does
     try:
-        try:
-            service = start_service(session, args, "gateway")
-        except ServiceError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return code
+        if session is not None:
+            try:
+                service = start_service(session, args, "gateway")
+            except ServiceError as exc:
+                print(f"{prog}: error: {exc}", file=sys.stderr)
+                return code
         try:
             tlog = TlogWriter(args.tlog)
         except OSError as exc:
@@ -1310,7 +1491,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             print(f"{prog}: error: cannot open tlog {args.tlog}: {why}", file=sys.stderr)
             return code
         gateway = MavlinkGateway(
-            session.gs,
+            gs,
             endpoints,
             tlog=tlog,
             rate_hz=args.rate,
@@ -1328,15 +1509,19 @@ def run_from_args(args: argparse.Namespace) -> int:
             for ep in endpoints
             if ep.address is not None
         )
-        session.log.write("gateway_start", mavlink=[ep.url for ep in endpoints], tlog=tlog.path)
+        gs.log.write("gateway_start", mavlink=[ep.url for ep in endpoints], tlog=tlog.path)
         print(f"gateway: MAVLink on {where}; tlog {tlog.path}", flush=True)
+        stop = None if remote is None else (lambda: remote.lost is not None)
         with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is how a gateway stops
-            gateway.run(args.duration)
+            gateway.run(args.duration, stop)
+        if remote is not None and remote.lost is not None:
+            print(f"{prog}: error: {remote.problems()[0]}", file=sys.stderr)
+            return code
         code = 0
         return code
     finally:
         if gateway is not None:
-            session.log.write(
+            gs.log.write(
                 "gateway_end",
                 systems=sorted(gateway.systems),
                 sent=gateway.sent,
@@ -1348,4 +1533,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         if service is not None:
             service.close("the gateway stopped")
         on_sigterm(previous_sigterm)
-        session.close(code)
+        if session is not None:
+            session.close(code)
+        else:
+            gs.close()

@@ -33,6 +33,7 @@ from typing import Any
 import serial
 from serial.urlhandler import protocol_loop
 
+from groundstation.diagnosis import problems
 from groundstation.fleet import CommandHandle, Fleet, FleetEvent, RetryPolicy
 from groundstation.log import FleetLog
 from protocol import fleet as fp
@@ -345,6 +346,11 @@ class GroundStation:
 
     def remove_listener(self, fn: Callable[[FleetEvent | LinkEvent], None]) -> None:
         self._listeners.remove(fn)
+
+    def problems(self) -> list[str]:
+        """What is wrong with the link and the fleet heard over it, one line each
+        (:func:`groundstation.diagnosis.problems`)."""
+        return problems(self.fleet, self.link)
 
     def open(self) -> None:
         """Open the link (:class:`LinkError` if it cannot be opened)."""

@@ -20,9 +20,18 @@ client sends requests with an ``id`` of its choosing and gets one ``reply`` per 
   QGroundControl's take-off action does); the plain protocol refuses TAKEOFF on a disarmed
   drone with NOT_ARMED.
 - ``{"id": 2, "op": "status"}``: the reply is the fleet's state (below).
-- ``{"id": 3, "op": "subscribe", "state_hz": 2, "events": true}``: from then on ``state``
-  messages at ``state_hz`` and every fleet and link ``event``; ``unsubscribe`` stops them.
+- ``{"id": 3, "op": "subscribe", "state_hz": 2, "events": true, "packets": false}``: from
+  then on ``state`` messages at ``state_hz`` and every fleet and link ``event``; with
+  ``packets`` also a ``packet`` message for every TELEMETRY and HEARTBEAT accepted from a
+  drone (its fields as the fleet protocol names them, the drone's MAC, RSSI, epoch and link
+  quality then): what a client that mirrors the fleet needs (:mod:`groundstation.remote`,
+  the gateway and console as clients). ``unsubscribe`` stops them.
 - ``{"id": 4, "op": "cancel", "handle": 7}``: stop retrying a command.
+- ``{"id": 5, "op": "command", "fleet_command": {"command": 3, "params": {...}}, ...}``: a
+  command given as the fleet protocol's code and integer arguments instead of a name in SI
+  units (a MAVLink gateway translates to those itself).
+- ``{"id": 6, "op": "log", "event": "mavlink_command", "fields": {...}}``: a line in the
+  service's fleet log, stamped with the client's name (one log for every tool).
 
 The state: ``drones`` (the rows of :meth:`groundstation.fleet.Fleet.table`), ``link``
 (port, connected, bytes and frames read, what the parser dropped, frames not sent),
@@ -40,6 +49,7 @@ import contextlib
 import errno
 import ipaddress
 import json
+import re
 import select
 import socket
 import time
@@ -69,7 +79,9 @@ PROTOCOL_VERSION = 1
 MAX_CLIENT_BACKLOG = 4 << 20  # bytes queued for one client before it is dropped
 MAX_REQUEST_LINE = 64 << 10
 DEFAULT_LISTEN_S = 1.2  # "all" with no drone known yet: hear the fleet this long first
-_ALLOWED_OPS = ("command", "status", "subscribe", "unsubscribe", "cancel")
+_ALLOWED_OPS = ("command", "status", "subscribe", "unsubscribe", "cancel", "log")
+_PACKET_EVENTS = ("telemetry", "heartbeat")
+_LOG_EVENT = re.compile(r"[a-z][a-z0-9_]{0,40}")
 
 
 class ServiceError(Exception):
@@ -166,6 +178,7 @@ class _Client:
         "inbuf",
         "name",
         "outbuf",
+        "packets",
         "pending",
         "sock",
         "state_at",
@@ -179,6 +192,7 @@ class _Client:
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.events = False
+        self.packets = False
         self.state_period: float | None = None
         self.state_at = 0.0
         self.pending: list[_Pending] = []
@@ -420,12 +434,36 @@ class FleetService:
                 "level": "warning" if event.kind != "link_connected" else "info",
             }
         else:
+            if event.kind in _PACKET_EVENTS and event.drone is not None:
+                self._forward_packet(event)
             if event.level == "debug":
                 return  # telemetry, heartbeats, attempts: the state messages carry them
             message = {"type": "event", **event.as_dict()}
         for client in list(self._clients.values()):
             if client.events:
                 self._send(client, message)
+
+    def _forward_packet(self, event: FleetEvent) -> None:
+        readers = [c for c in self._clients.values() if c.packets]
+        if not readers:
+            return
+        drone = self.gs.fleet.drones.get(event.drone)  # type: ignore[arg-type]
+        if drone is None:
+            return
+        fields = {k: v for k, v in event.data.items() if k != "seq"}
+        message = {
+            "type": "packet",
+            "kind": event.kind,
+            "drone": event.drone,
+            "time": round(event.time, 4),
+            "fields": fields,
+            "mac": None if drone.mac is None else drone.mac.hex(":"),
+            "rssi_dbm": drone.rssi_dbm,
+            "epoch": drone.epoch,
+            "link_quality": drone.link_quality(event.time),
+        }
+        for client in readers:
+            self._send(client, message)
 
     # -- requests -----------------------------------------------------------------------
 
@@ -454,8 +492,10 @@ class FleetService:
             elif op == "subscribe":
                 reply = self._subscribe(client, request)
             elif op == "unsubscribe":
-                client.events, client.state_period = False, None
+                client.events, client.packets, client.state_period = False, False, None
                 reply = {}
+            elif op == "log":
+                reply = self._client_log(client, request)
             elif op == "cancel":
                 reply = self._cancel(client, request)
             else:
@@ -472,9 +512,20 @@ class FleetService:
         if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not 0 <= hz <= 50:
             raise ValueError(f"state_hz: expected 0..50, got {hz!r}")
         client.events = bool(request.get("events", True))
+        client.packets = bool(request.get("packets", False))
         client.state_period = 1.0 / hz if hz else None
         client.state_at = self.gs.clock()
-        return {"state_hz": hz, "events": client.events}
+        return {"state_hz": hz, "events": client.events, "packets": client.packets}
+
+    def _client_log(self, client: _Client, request: dict[str, Any]) -> dict[str, Any]:
+        event = request.get("event")
+        if not isinstance(event, str) or not _LOG_EVENT.fullmatch(event):
+            raise ValueError(f"event: expected a lower-case name, got {event!r}")
+        fields = request.get("fields") or {}
+        if not isinstance(fields, dict) or any(k in ("event", "client", "t") for k in fields):
+            raise ValueError("fields: expected an object without event, client or t")
+        self._note(event, client=client.name, **fields)
+        return {}
 
     def _cancel(self, client: _Client, request: dict[str, Any]) -> dict[str, Any]:
         handle_id = request.get("handle")
@@ -487,10 +538,15 @@ class FleetService:
 
     def _command(self, client: _Client, rid: Any, request: dict[str, Any]) -> dict[str, Any]:
         name = request.get("command")
-        args = request.get("args") or {}
-        if not isinstance(args, dict):
-            raise ValueError("args: expected an object")
-        cmd = commands.build(str(name), **args)
+        raw = request.get("fleet_command")
+        if raw is not None:
+            cmd = _fleet_command(raw)
+            name = cmd.command_name
+        else:
+            args = request.get("args") or {}
+            if not isinstance(args, dict):
+                raise ValueError("args: expected an object")
+            cmd = commands.build(str(name), **args)
         drones = _parse_drones(request.get("drones", "all"))
         timeout = request.get("timeout_s")
         if timeout is not None and (
@@ -588,6 +644,20 @@ def _started(pending: _Pending) -> dict[str, Any]:
     if pending.arm_handle is not None and pending.handle is None:
         out["arming"] = True
     return out
+
+
+def _fleet_command(raw: Any) -> fp.Command:
+    """``{"command": CODE, "params": {NAME: INT}}`` as a :class:`protocol.fleet.Command`."""
+    if not isinstance(raw, dict):
+        raise ValueError("fleet_command: expected an object")
+    code, params = raw.get("command"), raw.get("params") or {}
+    if not isinstance(params, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in params.values()
+    ):
+        raise ValueError("fleet_command: params must map names to integers")
+    if isinstance(code, bool) or not isinstance(code, int):
+        raise ValueError(f"fleet_command: command must be a code, got {code!r}")
+    return fp.Command(code, **params)
 
 
 def _disarmed(gs: GroundStation, drone: int) -> bool:

@@ -53,7 +53,6 @@ __all__ = [
     "load_key",
     "on_sigterm",
     "package_version",
-    "refuse_if_served",
     "reserve_session_epoch",
     "service_running",
     "start_service",
@@ -245,20 +244,6 @@ def start_service(session: Session, args: argparse.Namespace, tool: str) -> Flee
     service.open()
     session.log.write("service_start", address=format_address(service.address), tool=tool)
     return service
-
-
-def refuse_if_served(args: argparse.Namespace, tool: str) -> None:
-    """A console or gateway does not open the relay's port beside a running service (it
-    cannot be a client of one yet): :class:`SessionError` naming it, unless ``--no-service``."""
-    if getattr(args, "no_service", False):
-        return
-    address = getattr(args, "service", None) or default_service_address()
-    if service_running(address):
-        raise SessionError(
-            f"a corequad-gs serve runs at {format_address(address)} and holds the relay's "
-            f"port; the {tool} cannot be its client yet: stop it (the drones fail safe "
-            "without a link), or pass --no-service if it holds another port"
-        )
 
 
 def load_key(options: SessionOptions, warn: Callable[[str], None] = warn) -> fp.FleetKey:

@@ -120,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="--fleet: the air's packet loss probability (default 0)",
     )  # fmt: skip
     sil.add_argument(
+        "--workers", type=_positive_int, default=None, metavar="N",
+        help="--fleet: processes that fly the drones, their airs joined over loopback UDP "
+        f"(default: one per {DRONES_PER_PROCESS} drones, at most one per core)",
+    )  # fmt: skip
+    sil.add_argument(
         "--sitl-host", default=None, metavar="HOST",
         help="--fc betaflight-sitl: where SITL runs (default 127.0.0.1)",
     )  # fmt: skip
@@ -641,7 +646,8 @@ def _check_sil_options(args: argparse.Namespace) -> None:
     """Refuse options that would do nothing here (exit 2)."""
     error = args.parser.error
     fleet_only = [name for name, v in (("--serial", args.serial), ("--key", args.key),
-                  ("--insecure", args.insecure or None), ("--air-loss", args.air_loss))
+                  ("--insecure", args.insecure or None), ("--air-loss", args.air_loss),
+                  ("--workers", args.workers))
                   if v is not None]  # fmt: skip
     if args.fleet is None and fleet_only:
         error(f"{fleet_only[0]} applies to --fleet N only")
@@ -782,15 +788,18 @@ def _sil_fleet(args: argparse.Namespace) -> int:
     if not 0.0 <= air_loss <= 1.0:
         raise JobError(f"--air-loss {air_loss}: a probability in [0, 1]")
     # the scenario gives the shared world its obstacles (demo, wall: the wall at X = 10 m)
+    workers = args.workers or default_workers(args.fleet)
     config = FleetConfig(drones=args.fleet, seed=args.seed, serial=args.serial or "pty",
                          key=key, loss=air_loss, overrides=dict(args.set),
-                         world=args.scenario)  # fmt: skip
+                         world=args.scenario, workers=workers)  # fmt: skip
     try:
         sim = FleetSil(config, announce=lambda line: print(line, flush=True))
     except (OSError, ValueError) as exc:
         raise JobError(str(exc)) from None
-    print(f"{args.fleet} drones on the ground, ids 1..{args.fleet}, paced to real time (a "
-          "warning says so while this machine falls behind); Ctrl-C ends", flush=True)  # fmt: skip
+    where = f" in {workers} processes" if workers > 1 else ""
+    print(f"{args.fleet} drones on the ground, ids 1..{args.fleet}, paced to real time{where} "
+          "(a warning says so while this machine falls behind); Ctrl-C ends",
+          flush=True)  # fmt: skip
     try:
         sim.run(args.duration)
     except KeyboardInterrupt:
@@ -799,6 +808,19 @@ def _sil_fleet(args: argparse.Namespace) -> int:
         sim.close()
     print("\n".join(sim.report_lines()))
     return 0
+
+
+DRONES_PER_PROCESS = 8
+"""A fleet SIL process's share by default: one process flies 9 drones in real time on this
+machine's cores (docs/benchmarks.md, bench/fleet.py), 8 leaves the ground relay its room."""
+
+
+def default_workers(drones: int) -> int:
+    """One process per :data:`DRONES_PER_PROCESS` drones, at most one per core."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(cores or 1, -(-drones // DRONES_PER_PROCESS)))
 
 
 def _positive_int(text: str) -> int:

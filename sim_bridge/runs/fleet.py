@@ -13,14 +13,25 @@ else commands the drones: they wait on the ground for the ground station.
 The fleet key goes into every drone's NVS (``key``), as provisioning would; without one the
 drones run with the protocol's well-known insecure key (``fleet.insecure``), which the
 ground station must then be told too (``--insecure``).
+
+More drones than one core flies: with ``workers`` > 1 the drones are split into that many
+contiguous shares of ids; this process flies the first share and the ground relay, and each
+other share flies in a process of its own (``multiprocessing``, spawned). Each process paces
+its share to the wall clock and has its own air; the airs meet over loopback UDP
+(:class:`sim_bridge.links.air.UdpAir`, this process's bridge the well-known one), so every
+radio hears every other as on one air. Within one process the fleet is deterministic for a
+seed; across processes the interleaving follows the wall clock.
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import multiprocessing
+import sys
 import threading
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_ref.firmware import Firmware
@@ -31,8 +42,8 @@ from protocol.fleet import FleetKey
 from sim_bridge.devices.rig import SensorRig
 from sim_bridge.fc.virtual_f411 import VirtualFc
 from sim_bridge.links import open_link
-from sim_bridge.links.air import Air
-from sim_bridge.runs.pacing import LagWatch, Pacer
+from sim_bridge.links.air import Air, UdpAir
+from sim_bridge.runs.pacing import LagWatch, Pacer, timer_slack
 from sim_bridge.runs.sil import TUMBLE_PITCH_RAD
 from sim_bridge.world.clock import SimClock
 from sim_bridge.world.contact import ContactModel, Plane
@@ -41,11 +52,16 @@ from sim_bridge.world.plant import Plant, PlantParams
 from sim_bridge.world.scenarios import build_scenario
 from sim_bridge.world.truth import PlantTruth
 
-__all__ = ["DroneSim", "FleetConfig", "FleetSil", "MemoryNvs", "drone_mac"]
+__all__ = ["DroneSim", "FleetConfig", "FleetSil", "MemoryNvs", "drone_mac", "shares"]
 
 TICK_US = 1000
 GROUND_MAC = bytes.fromhex("02c0ffee0000")
 GROUND_POSITION = (-5.0, 0.0, -1.0)  # the operator's table, 5 m behind the line of drones
+MAX_WORKERS = 16
+PACER_SLACK_NS = 1000
+WORKER_SPIN_US = 300  # the pacer's spin with workers: a spinning process takes a whole core
+WORKER_START_TIMEOUT_S = 60.0
+WORKER_STOP_TIMEOUT_S = 10.0
 
 
 def drone_mac(drone_id: int) -> bytes:
@@ -85,6 +101,21 @@ class FleetConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
     realtime: bool = True
     spin_us: int = 1500  # the pacer's spin (less when another thread must run alongside)
+    workers: int = 1  # processes flying the drones (module doc); more need realtime
+    """With workers each process's pacer spins at most :data:`WORKER_SPIN_US` (``spin_us``
+    if smaller): a spin holds a core the others need."""
+
+
+def shares(drones: int, workers: int) -> list[list[int]]:
+    """The drone ids 1..``drones`` in ``workers`` contiguous shares whose sizes differ by at
+    most one, the larger first."""
+    base, extra = divmod(drones, workers)
+    out, first = [], 1
+    for w in range(workers):
+        n = base + (1 if w < extra else 0)
+        out.append(list(range(first, first + n)))
+        first += n
+    return out
 
 
 class DroneSim:
@@ -141,31 +172,63 @@ class DroneSim:
 
 
 class FleetSil:
-    """The drones, the air and the ground relay, stepped together at 1 kHz."""
+    """The drones, the air and the ground relay, stepped together at 1 kHz; with
+    ``config.workers`` > 1 this process's share of them, the others in worker processes
+    (module doc). ``ids``/``relay``/``air_peers`` are a worker's (internal)."""
 
-    def __init__(self, config: FleetConfig, announce: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        config: FleetConfig,
+        announce: Callable[[str], None] | None = None,
+        *,
+        ids: list[int] | None = None,
+        relay: bool = True,
+        air_peers: tuple[int, ...] = (),
+    ) -> None:
         if not 1 <= config.drones <= 254:
             raise ValueError(f"fleet of {config.drones!r} drones: 1..254")
+        if not 1 <= config.workers <= min(MAX_WORKERS, config.drones):
+            raise ValueError(f"{config.workers!r} workers for {config.drones} drones: "
+                             f"1..{min(MAX_WORKERS, config.drones)}")  # fmt: skip
+        if config.workers > 1 and not config.realtime:
+            raise ValueError("workers > 1 need realtime: the processes meet on the wall clock")
+        groups = shares(config.drones, config.workers)
+        if ids is None:
+            ids = groups[0]
         self.config = config
+        self.ids = ids
         self.clock = clock = SimClock()
         self.world = world = World()
         scenario = build_scenario(config.world)
-        self.air = Air(seed=config.seed, loss=config.loss, latency_s=config.latency_s,
-                       jitter_s=config.jitter_s, clock=clock)  # fmt: skip
-        self.drones = [DroneSim(i + 1, config, clock, self.air, world, list(scenario.walls))
-                       for i in range(config.drones)]  # fmt: skip
-        self.serial = open_link(config.serial, baud=921600)
-        self.relay = GroundRelay(self.serial, self.air.radio(GROUND_MAC,
-                                 position_fn=lambda: GROUND_POSITION), MemoryNvs())  # fmt: skip
+        self.air = Air(seed=config.seed * 7919 + ids[0], loss=config.loss,
+                       latency_s=config.latency_s, jitter_s=config.jitter_s,
+                       clock=clock)  # fmt: skip
+        self.drones = [DroneSim(i, config, clock, self.air, world, list(scenario.walls))
+                       for i in ids]  # fmt: skip
+        self.serial = open_link(config.serial, baud=921600) if relay else None
+        self.relay = None
+        if self.serial is not None:
+            self.relay = GroundRelay(self.serial, self.air.radio(GROUND_MAC,
+                                     position_fn=lambda: GROUND_POSITION), MemoryNvs())  # fmt: skip
+        self.bridge = None
+        if config.workers > 1:
+            self.bridge = UdpAir(self.air, peers=air_peers)
         self.ticks = 0
-        self.pacer = Pacer(TICK_US, spin_us=config.spin_us) if config.realtime else None
+        spin = config.spin_us if config.workers == 1 else min(config.spin_us, WORKER_SPIN_US)
+        self.pacer = Pacer(TICK_US, spin_us=spin) if config.realtime else None
         self.lag = None  # warns while the fleet falls behind real time
         if self.pacer is not None and announce is not None:
-            self.lag = LagWatch(announce, what=f"{config.drones} drones")
-        self._stop = threading.Event()
-        self.where = self._where()
-        if announce is not None:
+            what = f"{config.drones} drones" if len(ids) == config.drones else _ids_text(ids)
+            self.lag = LagWatch(announce, what=what)
+        self._stop: Any = threading.Event()
+        self.workers: list[_Worker] = []
+        self.where = self._where() if self.serial is not None else None
+        if relay and announce is not None:
             announce(f"ground relay serial: {self.where}")
+        if relay and self.bridge is not None:
+            self.workers = [_Worker(config, group, self.bridge.port) for group in groups[1:]]
+            for worker in self.workers:
+                worker.wait_ready()
 
     def _where(self) -> str:
         s = self.serial
@@ -184,10 +247,13 @@ class FleetSil:
                 self.lag.update(k, late)
         now = k * TICK_US
         self.clock.set(now)
+        if self.bridge is not None:
+            self.bridge.pump()
         self.air.pump()
         for drone in self.drones:
             drone.tick(now)
-        self.relay.update(now)
+        if self.relay is not None:
+            self.relay.update(now)
         self.ticks = k + 1
 
     def run(self, duration_s: float | None = None) -> None:
@@ -196,9 +262,11 @@ class FleetSil:
         paused = self.pacer is not None and gc.isenabled()
         if paused:
             gc.disable()  # a collection pause is a late tick
+        slack = timer_slack(PACER_SLACK_NS) if self.pacer is not None else contextlib.nullcontext()
         try:
-            while not self._stop.is_set() and (end is None or self.ticks < end):
-                self.step()
+            with slack:  # the pacer's sleeps end on time (Linux: up to 50 µs late by default)
+                while not self._stop.is_set() and (end is None or self.ticks < end):
+                    self.step()
         finally:
             if paused:
                 gc.enable()
@@ -207,24 +275,123 @@ class FleetSil:
         self._stop.set()
 
     def close(self) -> None:
-        self.serial.close()
+        """Stop the workers (collecting their shares' reports) and close the ports."""
+        for worker in self.workers:
+            worker.stop()
+        for worker in self.workers:
+            worker.collect()
+        if self.serial is not None:
+            self.serial.close()
+        if self.bridge is not None:
+            self.bridge.close()
 
     def jitter(self) -> dict[str, Any]:
         return self.pacer.report().to_dict() if self.pacer is not None else {}
 
     def snapshot(self) -> list[dict[str, Any]]:
-        return [d.snapshot() for d in self.drones]
+        """Every drone's mode and position: this process's now, the workers' as they
+        reported them when they stopped (:meth:`close`)."""
+        out = [d.snapshot() for d in self.drones]
+        for worker in self.workers:
+            out += (worker.report or {}).get("snapshot", [])
+        return sorted(out, key=lambda d: d["id"])
+
+    def shares_jitter(self) -> list[tuple[list[int], int, dict[str, Any]]]:
+        """(drone ids, ticks, jitter) of every process, this one first."""
+        out = [(self.ids, self.ticks, self.jitter())]
+        for worker in self.workers:
+            report = worker.report or {}
+            out.append((worker.ids, report.get("ticks", 0), report.get("jitter", {})))
+        return out
 
     def report_lines(self) -> list[str]:
-        """What ``corequad-sim sil --fleet`` prints when it stops: the tick jitter and each
-        drone's mode and position."""
+        """What ``corequad-sim sil --fleet`` prints when it stops: the tick jitter (of each
+        process) and each drone's mode and position."""
         from protocol.fleet import MODE_NAMES
 
-        j = self.jitter()
-        p99, missed = j.get("tick_jitter_p99_us"), j.get("missed_ticks")
-        lines = [f"stopped after {self.ticks / 1000:.1f} s; tick jitter p99 {p99} µs, "
-                 f"{missed} missed ticks"]  # fmt: skip
+        lines = []
+        for ids, ticks, j in self.shares_jitter():
+            p99, missed = j.get("tick_jitter_p99_us"), j.get("missed_ticks")
+            who = "" if len(ids) == self.config.drones else f"{_ids_text(ids)}: "
+            lines.append(f"{who}stopped after {ticks / 1000:.1f} s; tick jitter p99 {p99} µs, "
+                         f"{missed} missed ticks")  # fmt: skip
         for d in self.snapshot():
             lines.append(f"  drone {d['id']}: {MODE_NAMES.get(d['mode'], d['mode'])}, position "
                          f"{d['position_ned_m']}{', CRASHED' if d['crashed'] else ''}")  # fmt: skip
         return lines
+
+
+def _ids_text(ids: list[int]) -> str:
+    return f"drone {ids[0]}" if len(ids) == 1 else f"drones {ids[0]}–{ids[-1]}"
+
+
+class _Worker:
+    """A share of the fleet in a process of its own (:func:`_fly_share`)."""
+
+    def __init__(self, config: FleetConfig, ids: list[int], air_port: int) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.ids = ids
+        self._stop = ctx.Event()
+        self._ready = ctx.Event()
+        self._out = ctx.Queue()
+        self.report: dict[str, Any] | None = None
+        # the key's HMAC state does not pickle: the worker rebuilds it from its bytes
+        key = None if config.key is None else config.key.key
+        self._process = ctx.Process(
+            target=_fly_share,
+            args=(
+                replace(config, key=None),
+                key,
+                ids,
+                air_port,
+                self._stop,
+                self._ready,
+                self._out,
+            ),
+            name=f"corequad fleet {_ids_text(ids)}",
+            daemon=True,
+        )
+        self._process.start()
+
+    def wait_ready(self) -> None:
+        if not self._ready.wait(WORKER_START_TIMEOUT_S) or not self._process.is_alive():
+            self.stop()
+            raise OSError(f"the worker process for {_ids_text(self.ids)} did not start")
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def collect(self) -> None:
+        """Wait for its report (its ticks, jitter and drones) and its end."""
+        try:
+            self.report = self._out.get(timeout=WORKER_STOP_TIMEOUT_S)
+        except Exception:  # queue.Empty, or a worker that died: no report
+            self.report = None
+        self._process.join(WORKER_STOP_TIMEOUT_S)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(WORKER_STOP_TIMEOUT_S)
+
+
+def _fly_share(config: FleetConfig, key: bytes | None, ids: list[int], air_port: int,
+               stop: Any, ready: Any, out: Any) -> None:  # fmt: skip
+    """A worker process: fly drones ``ids`` in real time, their air joined to the main
+    process's (UDP ``air_port``), until ``stop``; then put its report in ``out``."""
+    if key is not None:
+        config = replace(config, key=FleetKey(key))
+
+    def announce(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    sim = FleetSil(config, announce, ids=ids, relay=False, air_peers=(air_port,))
+    sim._stop = stop
+    ready.set()
+    try:
+        sim.run()
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the main one reports
+        pass
+    finally:
+        out.put({"ids": ids, "ticks": sim.ticks, "jitter": sim.jitter(),
+                 "snapshot": sim.snapshot()})  # fmt: skip
+        if sim.bridge is not None:
+            sim.bridge.close()

@@ -741,7 +741,7 @@ def test_telemetry_and_heartbeat_fields():
     t, tlm = rig.gs.telemetry[-1]
     p = tlm.payload
     assert p.mode == Mode.DISARMED and (p.gnss_fix, p.satellites) == (3, 0)
-    assert (p.battery_mv, p.battery_percent) == (8000, 255)
+    assert (p.battery_mv, p.battery_percent) == (8000, 78)  # 4.00 V a cell: 75–80 % (2.5 of 5)
     assert p.uptime_ms == t // 1000 and p.rssi_dbm == -61 and p.link_quality == 100
     assert p.ground_age_ms == (t - 2000 * MS) // 1000  # the heartbeat of t = 2 s
     assert p.health == rig.fw.state.health | rig.fw.commander.faults

@@ -22,6 +22,8 @@ from collections import Counter
 import pytest
 
 from groundstation import cli
+from groundstation.service import FleetService, format_address
+from groundstation.session import Session, SessionOptions
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC
@@ -273,3 +275,35 @@ def fake_drone() -> type[FakeDrone]:
 def fake_relay() -> type[FakeRelay]:
     """The fake relay on a loopback TCP port: ``with fake_relay(drones) as relay: relay.url``."""
     return FakeRelay
+
+
+class RunningService:
+    """A FleetService on an ephemeral loopback port, its loop in a thread."""
+
+    def __init__(self, relay_url: str, key_file, log_path, **session_kw) -> None:
+        options = SessionOptions(port=relay_url, key=str(key_file), log=str(log_path))
+        self.session = Session(options, "serve", warn_events=False, **session_kw)
+        self.service = FleetService(self.session.gs, ("127.0.0.1", 0), log=self.session.log.write)
+        self.service.open()
+        self.address = self.service.address
+        self.text = format_address(self.address)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.service.run, args=(self._stop.is_set,))
+
+    def __enter__(self) -> RunningService:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(10)
+        self.service.close()
+        self.session.close()
+
+
+@pytest.fixture
+def running_service() -> type[RunningService]:
+    """``running_service(relay_url, key_file, log_path)``: a `corequad-gs serve` (session and
+    FleetService on an ephemeral loopback port) with its loop in a thread, as a context
+    manager; ``.address``/``.text`` is where its clients connect."""
+    return RunningService

@@ -421,3 +421,105 @@ def test_the_table_shows_positions_in_the_fleets_frame_where_homes_are_known():
     assert ConsoleApp._cells(row)["position"] == "1.50 / 2.75 / -2.00"  # 3 m east of drone 1
     row["fleet_position_ned_m"] = None  # no home yet: the drone's own frame
     assert ConsoleApp._cells(row)["position"] == "1.50 / -0.25 / -2.00"
+
+
+def test_the_console_is_a_client_of_a_running_service(
+    tmp_path, key_file, fake_drone, fake_relay, running_service
+):
+    """Issue 13: beside a running `corequad-gs serve` the console does not open the port: its
+    table, commands and log lines go through the service, and it quits without asking (the
+    service keeps the drones' link)."""
+    key = fp.parse_key_file(key_file.read_text())
+    drones = three_drones(fake_drone, key)
+    with (
+        fake_relay(drones) as relay,
+        running_service(relay.url, key_file, tmp_path / "serve.jsonl") as svc,
+    ):
+        connections = relay.connections
+        session = console.open_session(make_args("--service", svc.text))
+        assert session.remote is not None and session.session is None
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=SIZE) as pilot:
+                assert await until(pilot, lambda: len(app.table_text()) == 3, 10.0)
+                await pilot.pause(0.3)
+                table = app.table_text()
+                assert [table[d]["mode"] for d in (1, 2, 3)] == ["ARMED", "HOLD", "DISARMED"]
+                assert table[1]["battery"] == "11.00 V 80%"
+                hint = next(t for level, t in app.messages if level == "hint")
+                assert hint.startswith(f"a client of the corequad-gs service at {svc.text}")
+                await enter_line(pilot, app, "takeoff all --alt 3")
+                takeoff = fp.Command.takeoff(3000)
+                assert await until(
+                    pilot, lambda: all(d.executed and d.executed[-1] == takeoff for d in drones),
+                    10.0,
+                )  # fmt: skip
+                assert [d.executed for d in drones] == [
+                    [takeoff],
+                    [takeoff],
+                    [fp.Command.arm(), takeoff],  # armed first, through the service
+                ]
+                assert await until(
+                    pilot,
+                    lambda: ("info", "TAKEOFF: accepted by drones 1, 2, 3") in app.messages,
+                    10.0,
+                )
+                assert await until(pilot, lambda: app.table_text()[2]["mode"] == "HOLD")
+                await enter_line(pilot, app, "quit")  # drones in the air: no question asked
+                await pilot.pause(0.05)
+            assert app.return_code == 0
+
+        run(scenario())
+        session.close(0)
+        assert relay.connections == connections  # the service kept the port
+
+        def heartbeats() -> int:
+            return sum(1 for _, p in relay.radio_tx if p is not None and p.type == fp.HEARTBEAT)
+
+        before = heartbeats()  # the link outlives the console: the service heart-beats on
+        deadline = time.monotonic() + 30.0
+        while heartbeats() < before + 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert heartbeats() >= before + 3
+    records = read_log(tmp_path / "serve.jsonl")
+    inputs = [r for r in records if r["event"] == "console_input"]
+    assert [r["text"] for r in inputs] == ["takeoff all --alt 3", "quit"][: len(inputs)]
+    assert inputs and all(r["client"].startswith("client ") for r in inputs)
+    assert sum(r["event"] == "session_start" for r in records) == 1
+
+
+def test_legible_at_80_by_24(tmp_path, key_file, fake_drone, fake_relay):
+    """On an 80×24 terminal a row of every column fits the width (compact cells), the status
+    line, the table, the log pane and the command line are all on the screen; wider, the
+    table goes back to its full cells."""
+    key = fp.parse_key_file(key_file.read_text())
+    drones = three_drones(fake_drone, key)
+    with fake_relay(drones) as relay:
+        args = make_args("--port", relay.url, "--key", str(key_file), "--log", str(tmp_path / "l"))
+        session = console.open_session(args)
+        app = session.app()
+
+        async def scenario() -> None:
+            async with app.run_test(size=(80, 24)) as pilot:
+                assert await until(pilot, lambda: len(app.table_text()) == 3)
+                await pilot.pause(0.3)
+                table = app.query_one("#drones")
+                assert table.virtual_size.width <= 80, table.virtual_size
+                row = app.table_text()[2]
+                assert row["position"] == "2.0/-0.5/-2.0" and row["battery"] == "80%"
+                assert row["gnss"] == "3D 11" and row["heard"].endswith("s")
+                assert [str(c.label) for c in table.columns.values()][2:5] == [
+                    "N/E/D m", "ALT", "BATT",
+                ]  # fmt: skip
+                for widget in ("#status", "#drones", "#log", "#command"):
+                    region = app.query_one(widget).region
+                    assert region.height >= 1 and region.bottom <= 24, (widget, region)
+                assert app.query_one("#log").region.height >= 3  # room for the results
+                await pilot.resize_terminal(150, 40)
+                await pilot.pause(0.3)
+                assert app.table_text()[2]["position"] == "2.00 / -0.50 / -2.00"
+                assert app.table_text()[2]["battery"] == "11.00 V 80%"
+
+        run(scenario())
+        session.close(0)

@@ -30,6 +30,8 @@ from groundstation import gateway as gw
 from groundstation.fleet import ACKED, NO_ANSWER, SUPERSEDED, DroneResult, DroneState, Fleet
 from groundstation.link import GroundStation, RelayLink
 from groundstation.log import FleetLog, read_log
+from groundstation.service import FleetService, format_address
+from groundstation.session import Session, SessionOptions
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC
@@ -37,8 +39,18 @@ from protocol.espnow import BROADCAST_MAC
 RELAY_MAC = bytes.fromhex("246f28aa0000")
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink2.MAV_COMP_ID_MISSIONPLANNER
 SPEED_MM_S = 2000  # every fake drone flies north at 2 m/s
+PATIENCE_S = 30.0  # a deadline for what takes milliseconds on an idle machine
 STREAMS = ("ATTITUDE", "SYS_STATUS", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED",
            "EXTENDED_SYS_STATE")  # fmt: skip
+
+
+def wait_for(predicate, timeout: float = PATIENCE_S) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
 
 
 def home_of(drone_id: int) -> tuple[int, int, int]:
@@ -153,6 +165,7 @@ class FakeRelay:
         self.server = socket.create_server(("127.0.0.1", 0))
         self.url = f"socket://127.0.0.1:{self.server.getsockname()[1]}"
         self.conn: socket.socket | None = None
+        self.connections = 0  # accepted so far
         self.lock = threading.Lock()  # drones are changed by the test while this runs
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -191,6 +204,7 @@ class FakeRelay:
             readable, _, _ = select.select(socks, [], [], 0.01)
             if self.server in readable:
                 new, _ = self.server.accept()
+                self.connections += 1
                 new.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 if self.conn is not None:
                     self.conn.close()
@@ -933,3 +947,175 @@ def test_the_gateway_logs_a_wrong_key_once(tmp_path):
     told = [r["problem"] for r in records if r["event"] == "link_problem"]
     assert len(told) == 1 and f"fleet 0x{other.fleet_id:08x}, not ours" in told[0]
     assert "drones with a fleet key, and this ground station runs --insecure" in told[0]
+
+
+class _Serve:
+    """``corequad-gs serve`` in a thread: a session on ``relay_url`` and its service on an
+    ephemeral loopback port."""
+
+    def __init__(self, relay_url: str, tmp_path) -> None:
+        options = SessionOptions(
+            port=relay_url, insecure=True, log=str(tmp_path / "serve.jsonl"),
+            state=str(tmp_path / "serve.epoch"),
+        )  # fmt: skip
+        self.session = Session(options, "serve", warn_events=False)
+        self.service = FleetService(self.session.gs, ("127.0.0.1", 0), log=self.session.log.write)
+        self.service.open()
+        self.text = format_address(self.service.address)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.service.run, args=(self._stop.is_set,))
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            self._stop.set()
+            self._thread.join(10)
+            self.service.close("stopped by the test")
+            self.session.close()
+
+
+def test_the_gateway_is_a_client_of_a_running_service(tmp_path, capsys):
+    """Issue 13: with `corequad-gs serve` holding the relay's port, the gateway does not open
+    it: it presents the service's drones, its commands go through the service (one fleet
+    log), and when it exits the service keeps the link; when the service stops, the gateway
+    says so and exits 1."""
+    key = fp.FleetKey.insecure()
+    drones = [FakeDrone(1, key, mode=0), FakeDrone(2, key, mode=3)]
+    arm = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+    takeoff = mavlink2.MAV_CMD_NAV_TAKEOFF
+    with FakeRelay(drones) as relay:
+        serve = _Serve(relay.url, tmp_path)
+        client = Client()
+        try:
+            connections = relay.connections
+            # a gateway that comes and goes: it exits 0, the service keeps the link
+            short = _parser().parse_args([
+                "--service", serve.text, "--mavlink", client.url, "--duration", "2",
+                "--tlog", str(tmp_path / "short.tlog"),
+            ])  # fmt: skip
+            assert gw.run_from_args(short) == 0
+            heard = serve.session.fleet.drones[1].packets
+            assert wait_for(lambda: serve.session.fleet.drones[1].packets > heard + 20)
+            args = _parser().parse_args([
+                "--service", serve.text, "--mavlink", client.url, "--rate", "4",
+                "--tlog", str(tmp_path / "gw.tlog"), "--duration", "60",
+                "--port", "socket://127.0.0.1:9",  # never opened: the service holds the link
+            ])  # fmt: skip
+            result: list[int] = []
+            thread = threading.Thread(target=lambda: result.append(gw.run_from_args(args)))
+            thread.start()
+            client.wait_systems([1, 2], timeout=PATIENCE_S)
+            got = client.wait_for(lambda ms: of(ms, "LOCAL_POSITION_NED", 2), PATIENCE_S)
+            (pos,) = of(got, "LOCAL_POSITION_NED", 2)[-1:]
+            assert pos.y == pytest.approx(-1.0) and pos.z == pytest.approx(-1.5)
+            client.command_long(1, arm, [1])
+            got = client.wait_for(lambda ms: acks(ms, 1, arm), PATIENCE_S)
+            assert acks(got, 1, arm)[0].result == mavlink2.MAV_RESULT_ACCEPTED
+            client.command_long(1, takeoff, [0] * 6 + [3.0])
+            got = client.wait_for(lambda ms: acks(ms, 1, takeoff), PATIENCE_S)
+            assert acks(got, 1, takeoff)[0].result == mavlink2.MAV_RESULT_ACCEPTED
+            assert drones[0].executed == [fp.Command.arm(), fp.Command.takeoff(3000)]
+            hb = client.wait_for(
+                lambda ms: any(m.custom_mode == 4 for m in of(ms, "HEARTBEAT", 1)), PATIENCE_S
+            )
+            assert of(hb, "HEARTBEAT", 1)[-1].base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+            assert relay.connections == connections  # the port stayed the service's
+            serve.stop()  # the service goes: the gateway says so and stops
+            thread.join(PATIENCE_S)
+            assert result == [1]
+        finally:
+            serve.stop()
+            client.close()
+    out, err = capsys.readouterr()
+    assert out.startswith("corequad-gs gateway: a client of the corequad-gs service at ")
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith("corequad-gs gateway: error: the corequad-gs service at ")
+    )
+    records = read_log(tmp_path / "serve.jsonl")
+    kinds = Counter(r["event"] for r in records)
+    assert kinds["session_start"] == 1  # one session: the gateway opened none of its own
+    commands = [r for r in records if r["event"] == "mavlink_command"]
+    assert [r["command"] for r in commands] == ["COMPONENT_ARM_DISARM", "NAV_TAKEOFF"]
+    assert all(r["client"].startswith("client ") for r in commands)
+    # the short gateway's start and end; the second's start only (its service went first)
+    assert kinds["gateway_start"] == 2 and kinds["gateway_end"] == 1
+    assert not (tmp_path / "corequad-fleet.jsonl").exists()
+
+
+@pytest.mark.parametrize("lat0", [0.0, 47.4, -33.9, 60.0])
+def test_geodetic_to_ned_inverts_ned_to_geodetic_and_agrees_with_ecef(lat0):
+    home = (lat0, 179.9995, 488.0)  # across the antimeridian too
+    for north, east, down in [(300, 0, 0), (0, 300, 0), (-200, 150, -40), (120, -250, 10)]:
+        lat, lon, alt = gw.ned_to_geodetic(*home, north, east, down)
+        back = gw.geodetic_to_ned(home, lat, lon, alt)
+        assert back == pytest.approx((north, east, down), abs=1e-6)
+        ref = _exact_ned(lat0, 8.5, 488.0, north, east, down)  # the ECEF straight line
+        d = math.hypot(north, east)
+        n2, e2, _ = gw.geodetic_to_ned((lat0, 8.5, 488.0), ref[0], ref[1], ref[2])
+        bound = d * d * (1 + abs(math.tan(math.radians(lat0)))) / (2 * 6.36e6) + 1e-3
+        assert math.hypot(n2 - north, e2 - east) <= bound
+
+
+def test_geodetic_gotos_as_arducopter_takes_them(tmp_path):
+    """QGroundControl's "go here" (COMMAND_INT DO_REPOSITION), MAVProxy's ``guided LAT LON
+    ALT`` (a MISSION_ITEM_INT with current 2) and SET_POSITION_TARGET_GLOBAL_INT each become
+    a GOTO to the point's offset from that drone's home, answered as ArduCopter answers."""
+    key = fp.FleetKey.insecure()
+    drones = [FakeDrone(1, key, mode=3), FakeDrone(2, key, mode=3)]
+    rel = mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    with running(drones, tmp_path, command_timeout=2.0) as (_gateway, client, _):
+        client.wait_systems([1, 2])
+        # wait until both homes are known: GLOBAL_POSITION_INT flows once they are
+        client.wait_for(lambda ms: {1, 2} <= systems(of(ms, "GLOBAL_POSITION_INT")), PATIENCE_S)
+        home1 = tuple(v / s for v, s in zip(home_of(1), (1e7, 1e7, 1e3), strict=True))
+        home2 = tuple(v / s for v, s in zip(home_of(2), (1e7, 1e7, 1e3), strict=True))
+        lat1, lon1, _ = gw.ned_to_geodetic(*home1, 10.0, 5.0, 0.0)
+        mark = len(client.messages)
+        client.conn.mav.command_int_send(
+            1, 1, rel, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0,
+            round(lat1 * 1e7), round(lon1 * 1e7), 3.0,
+        )  # fmt: skip
+        client.conn.mav.mission_item_int_send(
+            2, 1, 0, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink2.MAV_CMD_NAV_WAYPOINT,
+            gw.GUIDED_WAYPOINT, 0, 0, 0, 0, 0,
+            round(lat1 * 1e7), round(lon1 * 1e7), 4.0,
+        )  # fmt: skip
+        client.command_long(1, mavlink2.MAV_CMD_DO_REPOSITION, [-1, 1, 0, 0, 47.0, 8.0, 3.0])
+        got = client.wait_for(
+            lambda ms: len(acks(ms, 1)) >= 2 and of(ms, "MISSION_ACK", 2), PATIENCE_S, since=mark
+        )
+        reposition = [m.result for m in acks(got, 1, mavlink2.MAV_CMD_DO_REPOSITION)]
+        assert sorted(reposition) == sorted(
+            [mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_COMMAND_INT_ONLY]
+        )
+        (mission_ack,) = of(got, "MISSION_ACK", 2)
+        assert mission_ack.type == mavlink2.MAV_MISSION_ACCEPTED
+        (goto1,) = drones[0].executed
+        assert goto1.command == fp.GOTO
+        q = 6  # mm: half of degE7's 1.11 cm of latitude, the protocol's resolution
+        assert goto1.params["north_mm"] == pytest.approx(10_000, abs=q)
+        assert goto1.params["east_mm"] == pytest.approx(5_000, abs=q)
+        assert goto1.params["down_mm"] == -3000  # 3 m above home
+        (goto2,) = drones[1].executed  # drone 2's home is elsewhere: the same point, another offset
+        expected = gw.geodetic_to_ned(home2, lat1, lon1, home2[2])
+        assert goto2.params["north_mm"] == pytest.approx(expected[0] * 1000, abs=q)
+        assert goto2.params["east_mm"] == pytest.approx(expected[1] * 1000, abs=q)
+        assert goto2.params["down_mm"] == -4000
+        # SET_POSITION_TARGET_GLOBAL_INT (AMSL): no ACK, a GOTO
+        amsl = home1[2] + 6.0
+        client.conn.mav.set_position_target_global_int_send(
+            0, 1, 1, mavlink2.MAV_FRAME_GLOBAL_INT, 0b110111111000,
+            round(lat1 * 1e7), round(lon1 * 1e7), amsl, 0, 0, 0, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        client.wait_for(lambda ms: len(drones[0].executed) == 2, PATIENCE_S)
+        assert drones[0].executed[-1].params["down_mm"] == pytest.approx(-6000, abs=2)
+        # a mission upload is not a guided waypoint: refused, nothing flown
+        mark = len(client.messages)
+        client.conn.mav.mission_item_int_send(
+            2, 1, 0, rel, mavlink2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, 10.0
+        )
+        got = client.wait_for(lambda ms: of(ms, "MISSION_ACK", 2), PATIENCE_S, since=mark)
+        assert of(got, "MISSION_ACK", 2)[0].type == mavlink2.MAV_MISSION_UNSUPPORTED
+        assert len(drones[1].executed) == 1

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
-import threading
 import time
 
 import pytest
@@ -21,8 +20,8 @@ from groundstation import cli
 from groundstation.client import FleetClient, ServiceConnection, ServiceUnavailable
 from groundstation.fleet import NOT_SENT, Fleet
 from groundstation.link import GroundStation, RelayLink
-from groundstation.service import FleetService, ServiceError, format_address, parse_address
-from groundstation.session import Session, SessionOptions
+from groundstation.log import read_log
+from groundstation.service import FleetService, ServiceError, parse_address
 from protocol import fleet as fp
 
 PATIENCE_S = 30.0  # a deadline for things that take milliseconds on an idle machine
@@ -41,30 +40,6 @@ def wait_for(predicate, timeout: float = PATIENCE_S) -> bool:
     return bool(predicate())
 
 
-class RunningService:
-    """A FleetService on an ephemeral loopback port, its loop in a thread."""
-
-    def __init__(self, relay_url: str, key_file, log_path, **session_kw) -> None:
-        options = SessionOptions(port=relay_url, key=str(key_file), log=str(log_path))
-        self.session = Session(options, "serve", warn_events=False, **session_kw)
-        self.service = FleetService(self.session.gs, ("127.0.0.1", 0), log=self.session.log.write)
-        self.service.open()
-        self.address = self.service.address
-        self.text = format_address(self.address)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self.service.run, args=(self._stop.is_set,))
-
-    def __enter__(self) -> RunningService:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(10)
-        self.service.close()
-        self.session.close()
-
-
 def heartbeats_to(relay, drone_id: int) -> int:
     return sum(
         1
@@ -73,7 +48,9 @@ def heartbeats_to(relay, drone_id: int) -> int:
     )
 
 
-def test_the_link_outlives_a_send_that_exits(tmp_path, key_file, capsys, fake_drone, fake_relay):
+def test_the_link_outlives_a_send_that_exits(
+    running_service, tmp_path, key_file, capsys, fake_drone, fake_relay
+):
     """The README's trial: `send takeoff` exited and 1.5 s later every drone failed safe.
     Through the service the ground station keeps heart-beating every drone after `send`
     has gone, and `send` never opened the port."""
@@ -81,7 +58,7 @@ def test_the_link_outlives_a_send_that_exits(tmp_path, key_file, capsys, fake_dr
     drones = [fake_drone(1, key), fake_drone(2, key)]
     with (
         fake_relay(drones) as relay,
-        RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc,
+        running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc,
     ):
         assert wait_for(lambda: len(svc.session.fleet.drones) == 2)
         connections = relay.connections
@@ -98,12 +75,14 @@ def test_the_link_outlives_a_send_that_exits(tmp_path, key_file, capsys, fake_dr
         assert relay.connections == connections  # the port stayed the service's
 
 
-def test_several_clients_at_once_and_a_state_stream(tmp_path, key_file, fake_drone, fake_relay):
+def test_several_clients_at_once_and_a_state_stream(
+    running_service, tmp_path, key_file, fake_drone, fake_relay
+):
     key = load_key(key_file)
     drones = [fake_drone(1, key), fake_drone(2, key), fake_drone(3, key)]
     with (
         fake_relay(drones) as relay,
-        RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc,
+        running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc,
     ):
         watcher = ServiceConnection(svc.address)
         commander = ServiceConnection(svc.address)
@@ -127,7 +106,7 @@ def test_several_clients_at_once_and_a_state_stream(tmp_path, key_file, fake_dro
         commander.close()
 
 
-def test_the_asyncio_client(tmp_path, key_file, fake_drone, fake_relay):
+def test_the_asyncio_client(running_service, tmp_path, key_file, fake_drone, fake_relay):
     """fleet.arm(all), fleet.takeoff(2, alt=3): awaitable results and a state stream."""
     key = load_key(key_file)
     drones = [fake_drone(1, key), fake_drone(2, key)]
@@ -147,7 +126,7 @@ def test_the_asyncio_client(tmp_path, key_file, fake_drone, fake_relay):
 
     with (
         fake_relay(drones) as relay,
-        RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc,
+        running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc,
     ):
         assert wait_for(lambda: len(svc.session.fleet.drones) == 2)
         refused, armed, flying, state = asyncio.run(operator(svc.address))
@@ -160,7 +139,7 @@ def test_the_asyncio_client(tmp_path, key_file, fake_drone, fake_relay):
 
 
 def test_takeoff_with_arm_first_arms_the_disarmed_drones(
-    tmp_path, key_file, fake_drone, fake_relay
+    running_service, tmp_path, key_file, fake_drone, fake_relay
 ):
     """What the console and the gateway ask for (QGroundControl's take-off arms first)."""
     key = load_key(key_file)
@@ -169,7 +148,7 @@ def test_takeoff_with_arm_first_arms_the_disarmed_drones(
         d.mode = 0
     with (
         fake_relay(drones) as relay,
-        RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc,
+        running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc,
     ):
         assert wait_for(lambda: len(svc.session.fleet.drones) == 2)
         with ServiceConnection(svc.address) as conn:
@@ -182,8 +161,10 @@ def test_takeoff_with_arm_first_arms_the_disarmed_drones(
     assert [c.command for c in drones[1].executed] == []
 
 
-def test_bad_requests_are_answered_and_the_connection_stays(tmp_path, key_file, fake_relay):
-    with fake_relay([]) as relay, RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc:
+def test_bad_requests_are_answered_and_the_connection_stays(
+    running_service, tmp_path, key_file, fake_relay
+):
+    with fake_relay([]) as relay, running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc:
         sock = socket.create_connection(svc.address, timeout=PATIENCE_S)
         reader = sock.makefile("rb")
         assert json.loads(reader.readline())["type"] == "hello"
@@ -196,6 +177,12 @@ def test_bad_requests_are_answered_and_the_connection_stays(tmp_path, key_file, 
             (b'{"id": 4, "op": "command", "command": "land", "drones": 300}\n', "1..254"),
             (b'{"id": 5, "op": "command", "command": "takeoff", "args": {"alt_m": -1}}\n',
              "above 0 m"),
+            (b'{"id": 6, "op": "command", "fleet_command": {"command": 4, "params": {}}}\n',
+             "missing"),
+            (b'{"id": 7, "op": "command", "fleet_command": {"command": 1, "params": {"a": 1.5}}}\n',
+             "params must map names to integers"),
+            (b'{"id": 8, "op": "log", "event": "Not A Name"}\n', "event: expected a lower-case"),
+            (b'{"id": 8, "op": "log", "event": "x", "fields": {"t": 1}}\n', "without event"),
         ):  # fmt: skip
             sock.sendall(line)
             reply = json.loads(reader.readline())
@@ -207,8 +194,10 @@ def test_bad_requests_are_answered_and_the_connection_stays(tmp_path, key_file, 
         sock.close()
 
 
-def test_an_address_in_use_and_a_remote_address_are_refused(tmp_path, key_file, fake_relay):
-    with fake_relay([]) as relay, RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc:
+def test_an_address_in_use_and_a_remote_address_are_refused(
+    running_service, tmp_path, key_file, fake_relay
+):
+    with fake_relay([]) as relay, running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc:
         second = FleetService(svc.session.gs, svc.address)
         with pytest.raises(ServiceError, match="in use: is another corequad-gs serve running"):
             second.open()
@@ -250,22 +239,22 @@ def test_no_service_is_unavailable_and_send_falls_back_with_a_warning(
 
 
 def test_a_service_holding_another_port_is_not_silently_used(
-    tmp_path, key_file, capsys, fake_relay
+    running_service, tmp_path, key_file, capsys, fake_relay
 ):
-    with fake_relay([]) as relay, RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc:
+    with fake_relay([]) as relay, running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc:
         code = cli.main(["status", "--service", svc.text, "--port", "socket://127.0.0.1:1"])
         assert code == 1
         assert f"holds {relay.url}, not socket://127.0.0.1:1" in capsys.readouterr().err
 
 
 def test_status_through_the_service_names_a_wrong_key_and_exits_1(
-    tmp_path, key_file, capsys, fake_drone, fake_relay
+    running_service, tmp_path, key_file, capsys, fake_drone, fake_relay
 ):
     other = fp.FleetKey(bytes(range(7, 39)))
     drones = [fake_drone(1, other), fake_drone(2, fp.FleetKey.insecure())]
     with (
         fake_relay(drones) as relay,
-        RunningService(relay.url, key_file, tmp_path / "f.jsonl") as svc,
+        running_service(relay.url, key_file, tmp_path / "f.jsonl") as svc,
     ):
         assert wait_for(lambda: len(svc.session.fleet.foreign_fleets) == 2)
         code = cli.main(["status", "--service", svc.text])
@@ -305,7 +294,7 @@ def test_a_command_while_the_port_is_down_is_not_sent(fake_drone, fake_relay):
 
 
 def test_a_drone_restarted_without_its_epoch_is_reacquired(
-    tmp_path, key_file, fake_drone, fake_relay
+    running_service, tmp_path, key_file, fake_drone, fake_relay
 ):
     """A restarted `sil --fleet` (its drones' NVS is new) once left a running console
     rejecting every packet as too_old. The service re-acquires the drone once its packets
@@ -314,7 +303,7 @@ def test_a_drone_restarted_without_its_epoch_is_reacquired(
     key = load_key(key_file)
     drone = fake_drone(1, key, epoch=9)
     log = tmp_path / "f.jsonl"
-    with fake_relay([drone]) as relay, RunningService(relay.url, key_file, log) as svc:
+    with fake_relay([drone]) as relay, running_service(relay.url, key_file, log) as svc:
         fleet = svc.session.fleet
         assert wait_for(lambda: 1 in fleet.drones and fleet.drones[1].epoch == 9)
         drone.window = fp.ReplayWindow(64)  # the restart: new counters, nothing heard yet
@@ -325,3 +314,44 @@ def test_a_drone_restarted_without_its_epoch_is_reacquired(
     events = [json.loads(line) for line in log.read_text().splitlines()]
     restarts = [e for e in events if e["event"] == "drone_restart"]
     assert len(restarts) == 1 and restarts[0]["old_epoch"] == 9 and restarts[0]["epoch"] == 1
+
+
+def test_packets_raw_commands_and_client_log_lines(
+    running_service, tmp_path, key_file, fake_drone, fake_relay
+):
+    """What the gateway and the console need as clients (groundstation.remote): every
+    accepted TELEMETRY and HEARTBEAT forwarded, a command by its fleet code and integer
+    arguments, and their log lines in the service's fleet log."""
+    key = load_key(key_file)
+    drones = [fake_drone(1, key), fake_drone(2, key)]
+    log_path = tmp_path / "f.jsonl"
+    with fake_relay(drones) as relay, running_service(relay.url, key_file, log_path) as svc:
+        conn = ServiceConnection(svc.address)
+        reply = conn.request("subscribe", state_hz=0, events=False, packets=True)
+        assert reply["packets"] is True
+        packets = []
+        while len({(p["drone"], p["kind"]) for p in packets}) < 4:
+            message = conn._next(PATIENCE_S)
+            if message["type"] == "packet":
+                packets.append(message)
+        tlm = next(p for p in packets if p["kind"] == "telemetry" and p["drone"] == 2)
+        assert fp.Telemetry(**tlm["fields"]).battery_percent == tlm["fields"]["battery_percent"]
+        assert set(tlm["fields"]) == {f[0] for f in fp.Telemetry.FIELDS}
+        assert tlm["mac"] == drones[1].mac.hex(":") and tlm["epoch"] is not None
+        assert 0 <= tlm["link_quality"] <= 100
+        hb = next(p for p in packets if p["kind"] == "heartbeat")
+        assert set(hb["fields"]) == {f[0] for f in fp.Heartbeat.FIELDS}
+        conn.request("unsubscribe")
+        rid = 77
+        conn._sock.sendall(
+            json.dumps({"id": rid, "op": "command", "drones": [2],
+                        "fleet_command": {"command": fp.TAKEOFF,
+                                          "params": {"altitude_mm": 2500}}}).encode() + b"\n"
+        )  # fmt: skip
+        result = conn._wait(rid, ("result",), PATIENCE_S)
+        assert result["ok"] and result["command"]["command"] == "TAKEOFF"
+        assert drones[1].executed == [fp.Command.takeoff(2500)] and drones[0].executed == []
+        conn.request("log", event="gateway_start", fields={"mavlink": ["udpout:127.0.0.1:1"]})
+        conn.close()
+    line = next(r for r in read_log(log_path) if r["event"] == "gateway_start")
+    assert line["client"].startswith("client ") and line["mavlink"] == ["udpout:127.0.0.1:1"]

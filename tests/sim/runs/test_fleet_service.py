@@ -1,11 +1,15 @@
 """The ground station as operators use it, on three byte-level simulated drones: one service
 (``groundstation.service``) holds the relay's port; ``corequad-gs send`` and ``status`` run
-as their own processes and exit; the drones keep flying. Then the service stops and the
-drones fail safe on their own schedule.
+as their own processes and exit; the drones keep flying; at once a gateway (its own process)
+presents them to a pymavlink ground station and the console (Textual's pilot) shows them,
+both as the service's clients. Then the service stops and the drones fail safe on their own
+schedule.
 
 The fleet SIL runs in real time in a thread (as in test_fleet_sil.py); the simulation's own
 clock times what the drones do. Waits are "until it happened, or a generous deadline"."""
 
+import argparse
+import asyncio
 import json
 import subprocess
 import sys
@@ -13,7 +17,9 @@ import threading
 import time
 
 import pytest
+from pymavlink import mavutil
 
+from groundstation import console
 from groundstation.service import FleetService, format_address
 from groundstation.session import Session, SessionOptions
 from protocol import fleet as fp
@@ -79,7 +85,50 @@ def served_fleet(tmp_path):
     sim.close()
 
 
-def test_send_exits_the_drones_fly_on_and_fail_safe_only_when_the_service_stops(served_fleet):
+def console_sees(address: str) -> dict:
+    """The console as a client of the service at ``address``: its table once every drone
+    shows HOLD (or after a deadline)."""
+    parser = argparse.ArgumentParser()
+    console.add_arguments(parser)
+    session = console.open_session(parser.parse_args(["--service", address]))
+    assert session.remote is not None  # a client, not a second opener of the port
+    app = session.app()
+    seen: dict = {}
+
+    async def look() -> None:
+        async with app.run_test(size=(150, 40)) as pilot:
+            deadline = time.monotonic() + PATIENCE_S
+            while time.monotonic() < deadline:
+                table = app.table_text()
+                if len(table) == 3 and all(row["mode"] == "HOLD" for row in table.values()):
+                    break
+                await pilot.pause(0.05)
+            seen.update(app.table_text())
+            await pilot.press("ctrl+q")  # no question: the service holds the link
+
+    asyncio.run(look())
+    session.close(0)
+    return seen
+
+
+def mavlink_sees(conn, timeout=PATIENCE_S) -> dict:
+    """The latest HEARTBEAT custom mode and LOCAL_POSITION_NED z of systems 1, 2, 3."""
+    modes, zs = {}, {}
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (len(modes) == len(zs) == 3):
+        msg = conn.recv_match(blocking=True, timeout=0.2)
+        if msg is None:
+            continue
+        if msg.get_type() == "HEARTBEAT":
+            modes[msg.get_srcSystem()] = msg.custom_mode
+        elif msg.get_type() == "LOCAL_POSITION_NED":
+            zs[msg.get_srcSystem()] = msg.z
+    return {"modes": modes, "z": zs}
+
+
+def test_send_exits_the_drones_fly_on_and_fail_safe_only_when_the_service_stops(
+    served_fleet, tmp_path
+):
     sim, session, address, stop = served_fleet
     fleet = session.fleet
     assert wait_for(lambda: len(fleet.known()) == 3 and all(
@@ -92,12 +141,42 @@ def test_send_exits_the_drones_fly_on_and_fail_safe_only_when_the_service_stops(
     assert out.count("ACCEPTED") == 3 and "warning" not in err
     assert wait_for(lambda: all(mode(sim, i) == "HOLD" for i in (1, 2, 3)))  # at altitude
 
-    # `send` has exited: the drones hold where they are, three failsafe timeouts long
+    # `send` has exited: the drones hold where they are, three failsafe timeouts long; in
+    # the meantime a gateway process and the console, both the service's clients
     t0 = sim.clock.now_us()
-    modes = set()
-    while sim.clock.now_us() - t0 < HELD_S * 1e6:
-        modes |= {mode(sim, i) for i in (1, 2, 3)}
-        time.sleep(0.02)
+    modes: set = set()
+    sampling = threading.Event()
+
+    def sample() -> None:
+        while not sampling.is_set() or sim.clock.now_us() - t0 < HELD_S * 1e6:
+            modes.update(mode(sim, i) for i in (1, 2, 3))
+            time.sleep(0.02)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    ground = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255)
+    port = ground.port.getsockname()[1]
+    gateway = subprocess.Popen(
+        [sys.executable, "-m", "groundstation.cli", "gateway", "--service", address,
+         "--mavlink", f"udpout:127.0.0.1:{port}", "--duration", "6",
+         "--tlog", str(tmp_path / "gw.tlog")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        seen = mavlink_sees(ground)
+        table = console_sees(address)
+        out, err = gateway.communicate(timeout=PATIENCE_S)
+    finally:
+        if gateway.poll() is None:
+            gateway.kill()
+        ground.close()
+    assert gateway.returncode == 0, err
+    assert "a client of the corequad-gs service" in out
+    assert seen["modes"] == {1: 5, 2: 5, 3: 5}  # HOLD shown as ArduCopter's LOITER
+    assert all(z < -0.9 * ALT_M for z in seen["z"].values()), seen
+    assert sorted(table) == [1, 2, 3] and {row["mode"] for row in table.values()} == {"HOLD"}
+    sampling.set()  # and at least three failsafe timeouts in all
+    sampler.join(PATIENCE_S)
     assert modes == {"HOLD"}, modes
     assert all(z(sim, i) < -0.9 * ALT_M for i in (1, 2, 3))
 

@@ -14,6 +14,7 @@ from groundstation.log import FleetLog, read_log
 from protocol import fleet as fp
 from protocol.fleet import Command
 from sim_bridge.runs.fleet import FleetConfig, FleetSil
+from sim_bridge.runs.fleet import shares as fp_shares
 
 KEY = fp.generate_key(bytes(range(32)))
 ALT_M = 2.0
@@ -159,3 +160,54 @@ def test_the_fleet_command_lines_meet_over_the_relays_tcp_serial(tmp_path):
         sim.kill()
         sim.communicate()
     assert (tmp_path / "corequad-fleet.jsonl").exists()  # the status run's fleet log
+
+
+def test_worker_processes_share_one_air(tmp_path):
+    """Issue 13 §4: with workers, drones fly in processes of their own and their radios meet
+    this process's over loopback UDP: the ground station hears all of them through the one
+    relay, commands one in each process, and the report names each process's share."""
+    assert [len(s) for s in fp_shares(5, 2)] == [3, 2] and fp_shares(5, 2)[1] == [4, 5]
+    config = FleetConfig(drones=4, seed=3, serial="tcp-listen://127.0.0.1:0", key=KEY,
+                         spin_us=200, workers=2)  # fmt: skip
+    sim = FleetSil(config)
+    assert [d.id for d in sim.drones] == [1, 2] and [w.ids for w in sim.workers] == [[3, 4]]
+    thread = threading.Thread(target=sim.run, daemon=True)
+    thread.start()
+    gs = GroundStation(RelayLink(sim.where), Fleet(KEY), FleetLog(tmp_path / "fleet.jsonl"))
+    try:
+        gs.open()
+        assert gs.run_until(lambda: gs.fleet.known() == [1, 2, 3, 4], 30.0), gs.fleet.known()
+        drones = gs.fleet.drones
+
+        def ready(d) -> bool:
+            return drones[d].health == 0 and (drones[d].gnss_fix or 0) >= 3 and drones[d].home
+
+        assert gs.run_until(lambda: all(ready(d) for d in drones), 30.0)
+        handle = command_all(gs, Command.arm(), timeout=30.0, drones=[2, 4])
+        assert handle.ok, handle.as_dict()
+        assert gs.run_until(
+            lambda: all(gs.fleet.drones[d].mode_name == "ARMED" for d in (2, 4)), 30.0
+        )
+        assert gs.fleet.drones[1].mode_name == gs.fleet.drones[3].mode_name == "DISARMED"
+        offsets = {row["id"]: row["home_offset_ned_m"] for row in gs.fleet.table()}
+    finally:
+        gs.close()
+        sim.stop()
+        thread.join(10)
+        sim.close()
+    # one world across the processes: drone 4's home 3 spacings east of drone 1's
+    assert offsets[1] == [0.0, 0.0, 0.0]
+    assert offsets[4][1] == pytest.approx(3 * config.spacing_m, abs=1.0)
+    lines = sim.report_lines()
+    assert lines[0].startswith("drones 1–2: stopped after ")
+    assert lines[1].startswith("drones 3–4: stopped after ")
+    snap = sim.snapshot()
+    assert [d["id"] for d in snap] == [1, 2, 3, 4]
+    assert [d["fc_armed"] for d in snap] == [False, True, False, True]
+
+
+def test_workers_need_real_time_and_a_drone_each():
+    with pytest.raises(ValueError, match="need realtime"):
+        FleetSil(FleetConfig(drones=4, workers=2, realtime=False, serial="loop://"))
+    with pytest.raises(ValueError, match="3 workers for 2 drones"):
+        FleetSil(FleetConfig(drones=2, workers=3, serial="loop://"))
