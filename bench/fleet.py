@@ -124,7 +124,8 @@ def hover_rtf(drones: int, seconds: float = 4.0) -> float:
 
 
 _REPORT = re.compile(r"(?:drones? (\d+)(?:–(\d+))?: )?stopped after ([\d.]+) s; tick jitter "
-                     r"p99 ([\d.]+) µs, (\d+) missed ticks")  # fmt: skip
+                     r"p99 ([\d.]+) µs, (\d+) missed ticks, (\d+) ms behind")  # fmt: skip
+KEPT_LAG_MS = 100  # "in real time": never warned (LagWatch: 0.1 s) and at most this behind
 
 
 def realtime_fleet(drones: int, workers: int, seconds: float) -> dict:
@@ -182,7 +183,7 @@ def realtime_fleet(drones: int, workers: int, seconds: float) -> dict:
             first = int(m.group(1) or 1)
             last = int(m.group(2) or m.group(1) or drones)
             shares.append((last - first + 1, float(m.group(3)) * 1000, float(m.group(4)),
-                           int(m.group(5))))  # fmt: skip
+                           int(m.group(5)), int(m.group(6))))  # fmt: skip
     return {
         "shares": shares,
         "warnings": sum("behind real time" in line for line in lines),
@@ -197,23 +198,26 @@ def realtime_table(sizes: list[int], workers: int, seconds: float) -> None:
     for n in sizes:
         r = realtime_fleet(n, min(workers, n), seconds)
         missed = sum(s[3] for s in r["shares"])
-        parts = ", ".join(f"{s[0]} drones: p99 {s[2]:.0f} µs, {s[3]} missed"
-                          for s in r["shares"])  # fmt: skip
-        print(f"  {n:2d} drones: {parts}; lag warnings {r['warnings']}; "
-              f"airborne {r['airborne']}/{n}", flush=True)  # fmt: skip
-        if missed == 0 and r["warnings"] == 0 and r["shares"]:
+        ticks = sum(s[1] for s in r["shares"]) or 1.0
+        parts = ", ".join(f"{s[0]} drones: p99 {s[2] / 1000:.1f} ms, {s[3]} missed, "
+                          f"{s[4]} ms behind at the end" for s in r["shares"])  # fmt: skip
+        print(f"  {n:2d} drones: {parts}; missed {100 * missed / ticks:.1f} % of ticks; lag "
+              f"warnings {r['warnings']}; airborne {r['airborne']}/{n}", flush=True)  # fmt: skip
+        kept = r["shares"] and all(s[4] <= KEPT_LAG_MS for s in r["shares"])
+        if kept and r["warnings"] == 0:
             held.append(n)
     if not held:
-        print("  no size kept every tick on time")
+        print(f"  no size kept within {KEPT_LAG_MS} ms of real time")
         return
     largest = max(held)
     one = realtime_fleet(largest, 1, seconds)
     missed_one = sum(s[3] for s in one["shares"])
     ticks_one = sum(s[1] for s in one["shares"]) or 1.0
-    print(f"  largest fleet with every tick on time in {workers} processes: {largest} drones; "
-          f"the same {largest} in one process (peer): {missed_one} missed ticks of "
-          f"{ticks_one:.0f} ({100 * missed_one / ticks_one:.1f} %), lag warnings "
-          f"{one['warnings']}")  # fmt: skip
+    behind = max((s[4] for s in one["shares"]), default=0)
+    print(f"  largest fleet kept in real time (never {KEPT_LAG_MS} ms behind) in {workers} "
+          f"processes: {largest} drones; the same {largest} in one process (peer): "
+          f"{100 * missed_one / ticks_one:.1f} % of ticks missed, {behind} ms behind at the "
+          f"end, lag warnings {one['warnings']}")  # fmt: skip
 
 
 def main() -> int:

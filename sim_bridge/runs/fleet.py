@@ -312,9 +312,10 @@ class FleetSil:
         lines = []
         for ids, ticks, j in self.shares_jitter():
             p99, missed = j.get("tick_jitter_p99_us"), j.get("missed_ticks")
+            lag_ms = (j.get("schedule_drift_us") or 0.0) / 1000
             who = "" if len(ids) == self.config.drones else f"{_ids_text(ids)}: "
             lines.append(f"{who}stopped after {ticks / 1000:.1f} s; tick jitter p99 {p99} µs, "
-                         f"{missed} missed ticks")  # fmt: skip
+                         f"{missed} missed ticks, {lag_ms:.0f} ms behind at the end")  # fmt: skip
         for d in self.snapshot():
             lines.append(f"  drone {d['id']}: {MODE_NAMES.get(d['mode'], d['mode'])}, position "
                          f"{d['position_ned_m']}{', CRASHED' if d['crashed'] else ''}")  # fmt: skip

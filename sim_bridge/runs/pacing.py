@@ -63,6 +63,7 @@ class JitterReport:
             "tick_jitter_max_us": round(self.max_us, 1),
             "missed_ticks": self.missed,
             "ticks_paced": self.ticks,
+            "schedule_drift_us": round(self.drift_us, 1),
         }
 
 
