@@ -41,8 +41,9 @@ STEPS: list[tuple[str, str, str | None, float | None]] = [
     ("mode GUIDED", r"GUIDED>", "DISARMED", None),
     ("arm throttle", r"COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", "ARMED", None),
     ("takeoff 3", r"COMMAND_ACK: NAV_TAKEOFF: ACCEPTED", "HOLD", 2.7),
-    ("mode LOITER", r"LOITER>", "HOLD", 2.7),
-    ("mode GUIDED", r"GUIDED>", "HOLD", 2.7),
+    ("mode LOITER", r"LOITER>", "HOLD", 2.7),  # holding already: LOITER
+    ("mode GUIDED", r"GUIDED>", "GOTO", 2.7),  # GUIDED at its position: a GOTO to here
+    ("guided {lat} {lon} 3", r"MISSION_ACK|Guided", "GOTO", 2.7),  # 5 m north of home
     ("mode LAND", r"LAND>", "LAND", None),
 ]
 MODE_TIMEOUT_S = 40.0
@@ -82,19 +83,20 @@ class Reader:
         return None, time.monotonic()
 
 
-def status(service: str) -> dict:
+def status(service: str) -> list:
     out = subprocess.run(
         [sys.executable, "-m", "groundstation.cli", "status", "--json", "--service", service],
         capture_output=True, text=True, timeout=20,
     )  # fmt: skip
     try:
-        return json.loads(out.stdout)
+        rows = json.loads(out.stdout)  # `status --json`: the fleet table, a list of rows
     except json.JSONDecodeError:
-        return {}
+        return []
+    return rows if isinstance(rows, list) else []
 
 
 def drone(service: str) -> dict:
-    rows = status(service).get("drones") or []
+    rows = status(service)
     return rows[0] if rows else {}
 
 
@@ -193,22 +195,40 @@ def main(argv: list[str] | None = None) -> int:
         print("| MAVProxy command | MAVProxy printed | ACK after | drone after | meets |")
         print("|---|---|---|---|---|")
         acks: list[float] = []
+        home = drone(service).get("home")
+        if not home:
+            raise RuntimeError("the drone reports no home: no geodetic goto to try")
+        from groundstation.gateway import ned_to_geodetic
+
+        lat, lon, _ = ned_to_geodetic(home[0], home[1], home[2], 5.0, 0.0, 0.0)
         for command, expect, mode, alt in STEPS:
             assert mp.stdin is not None
+            command = command.format(lat=f"{lat:.7f}", lon=f"{lon:.7f}")
             t0 = time.monotonic()
             mp.stdin.write(command + "\n")
             mp.stdin.flush()
             line, at = mp_out.wait_for(expect, 30)
             row = wait_drone(service, mode, alt, MODE_TIMEOUT_S)
+            if command.startswith("guided"):  # it flies there: 5 m north of home
+                deadline = time.monotonic() + MODE_TIMEOUT_S
+                while abs(((row.get("position_ned_m") or [0.0])[0]) - 5.0) > 0.5:
+                    if time.monotonic() > deadline:
+                        break
+                    time.sleep(0.5)
+                    row = drone(service)
             got_mode, got_alt = row.get("mode"), row.get("altitude_m")
             ok = line is not None and (mode is None or got_mode == mode)
             ok = ok and (alt is None or (got_alt or 0.0) >= alt)
+            if command.startswith("guided"):
+                ok = ok and abs((row.get("position_ned_m") or [0.0])[0] - 5.0) <= 0.5
             failures += not ok
             ack = f"{(at - t0) * 1000:.0f} ms" if line and "COMMAND_ACK" in line else "–"
             if line and "COMMAND_ACK" in line:
                 acks.append(at - t0)
             alt_text = "?" if got_alt is None else f"{got_alt:.2f}"
-            print(f"| `{command}` | {line or 'NOTHING'} | {ack} | {got_mode}, {alt_text} m "
+            north = (row.get("position_ned_m") or [float("nan")])[0]
+            print(f"| `{command}` | {line or 'NOTHING'} | {ack} | {got_mode}, {alt_text} m, "
+                  f"N {north:.2f} m "
                   f"| {'yes' if ok else 'NO'} |", flush=True)  # fmt: skip
         if peer:
             times = [t for _, t in peer if t is not None]

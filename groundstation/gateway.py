@@ -42,10 +42,10 @@ Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
   param2 21196 (force) with a disarm is the emergency stop, fleet ABORT; a forced arm is an
   ARM (the drone's own checks always apply). MAV_CMD_DO_FLIGHTTERMINATION param1 1 → ABORT.
 - MAV_CMD_DO_SET_MODE (and the SET_MODE message, answered by STATUSTEXT only) with
-  ArduCopter's custom modes: LAND → fleet LAND; LOITER, BRAKE, POSHOLD → a GOTO to where the
-  drone is (in the air; ACCEPTED at once on the ground); GUIDED → ACCEPTED at once (the
-  drones are always commanded from the ground); any other (RTL, AUTO, STABILIZE…)
-  UNSUPPORTED.
+  ArduCopter's custom modes: LAND → fleet LAND; LOITER, BRAKE, POSHOLD → ACCEPTED at once
+  in HOLD (shown as LOITER) or on the ground, else a GOTO to where the drone is; GUIDED → a
+  GOTO to where it is from HOLD or MISSION (GOTO is shown as GUIDED), else ACCEPTED at once;
+  any other (RTL, AUTO, STABILIZE…) UNSUPPORTED.
 - SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with a position → fleet GOTO (the
   drone's home frame, as LOCAL_POSITION_NED); it has no COMMAND_ACK: a refusal is a STATUSTEXT.
 - A geodetic goto → fleet GOTO to the point's NED offset from the drone's home
@@ -216,6 +216,7 @@ COPTER_MODE_FOR = {  # fleet mode -> the ArduCopter mode a ground station shows
     9: COPTER_LAND,  # LANDED: ArduCopter stays in LAND until disarmed
 }
 _HOLD_MODES = frozenset({COPTER_LOITER, COPTER_BRAKE, COPTER_POSHOLD})
+_HOLD, _MISSION = 3, 8  # fleet modes (protocol.fleet.MODE_NAMES)
 LANDED_STATE = {  # fleet mode -> EXTENDED_SYS_STATE.landed_state
     0: mavlink2.MAV_LANDED_STATE_ON_GROUND,
     1: mavlink2.MAV_LANDED_STATE_ON_GROUND,
@@ -529,24 +530,31 @@ def fleet_command_for(
 
 
 def _set_mode(base_mode: int, custom_mode: int, drone: DroneState | None) -> fp.Command | int:
-    """DO_SET_MODE (and SET_MODE) with an ArduCopter custom mode: LAND lands, LOITER, BRAKE
-    and POSHOLD hold where the drone is (a GOTO to its position), GUIDED is what the drones
-    always are; any other mode is UNSUPPORTED."""
+    """DO_SET_MODE (and SET_MODE) with an ArduCopter custom mode: LAND lands; LOITER, BRAKE
+    and POSHOLD hold where the drone is (accepted at once in HOLD, which is shown as LOITER,
+    else a GOTO to its position); GUIDED from a hold or a mission is a GOTO to where it is
+    (GOTO is shown as GUIDED), else accepted at once (on the ground, or going somewhere
+    already); any other mode is UNSUPPORTED. The fleet protocol has no HOLD command, so
+    LOITER asked while the drone moves holds it in GOTO, shown as GUIDED."""
     if not base_mode & _CUSTOM_FLAG:
         return mavlink2.MAV_RESULT_DENIED
     if custom_mode == COPTER_LAND:
         return fp.Command.land()
     if custom_mode == COPTER_GUIDED:
-        return mavlink2.MAV_RESULT_ACCEPTED
-    if custom_mode in _HOLD_MODES:
+        if drone is None or drone.mode not in (_HOLD, _MISSION):
+            return mavlink2.MAV_RESULT_ACCEPTED
+    elif custom_mode in _HOLD_MODES:
         if drone is None or drone.mode not in _AIRBORNE:
             return mavlink2.MAV_RESULT_ACCEPTED  # on the ground nothing moves
-        position = drone.position_ned_m
-        if position is None:
-            return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
-        n, e, d = (round(v * 1000) for v in position)
-        return fp.Command.goto(n, e, d)
-    return mavlink2.MAV_RESULT_UNSUPPORTED
+        if drone.mode == _HOLD:
+            return mavlink2.MAV_RESULT_ACCEPTED
+    else:
+        return mavlink2.MAV_RESULT_UNSUPPORTED
+    position = drone.position_ned_m
+    if position is None:
+        return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
+    n, e, d = (round(v * 1000) for v in position)
+    return fp.Command.goto(n, e, d)
 
 
 def mav_result_for(result: DroneResult) -> int:

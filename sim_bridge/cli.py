@@ -810,9 +810,10 @@ def _sil_fleet(args: argparse.Namespace) -> int:
     return 0
 
 
-DRONES_PER_PROCESS = 8
-"""A fleet SIL process's share by default: one process flies 9 drones in real time on this
-machine's cores (docs/benchmarks.md, bench/fleet.py), 8 leaves the ground relay its room."""
+DRONES_PER_PROCESS = 6
+"""A fleet SIL process's share by default: two processes of 6 kept 12 drones in real time on
+this project's 2-core machine, one process fewer than 8 (docs/benchmarks.md,
+``bench/fleet.py --realtime``)."""
 
 
 def default_workers(drones: int) -> int:

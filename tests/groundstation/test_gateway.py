@@ -502,6 +502,14 @@ def test_set_mode_maps_arducopters_modes():
     on_ground = DroneState(2, 0.0)
     on_ground.mode = 1
     assert gw.fleet_command_for(set_mode, [custom, mode["BRAKE"]], on_ground) == accepted
+    holding = DroneState(3, 0.0)
+    holding.mode = 3  # HOLD, shown as LOITER: LOITER changes nothing, GUIDED is a GOTO here
+    holding.telemetry = _telemetry(north_mm=10, east_mm=20, down_mm=-2000)
+    assert gw.fleet_command_for(set_mode, [custom, mode["LOITER"]], holding) == accepted
+    assert gw.fleet_command_for(set_mode, [custom, mode["GUIDED"]], holding) == fp.Command.goto(
+        10, 20, -2000
+    )
+    assert gw.fleet_command_for(set_mode, [custom, mode["GUIDED"]], flying) == accepted
 
 
 def _result(status, result=None) -> DroneResult:
@@ -918,8 +926,7 @@ def test_arducopter_style_modes_commands_and_requests(tmp_path):
         assert by[(1, mavlink2.MAV_CMD_REQUEST_MESSAGE)] == accepted
         assert by[(2, mavlink2.MAV_CMD_REQUEST_MESSAGE)] == accepted
         assert drones[0].executed == [fp.Command.land()]
-        (hold,) = drones[1].executed  # LOITER: a GOTO to where it was
-        assert hold.command == fp.GOTO and hold.params["down_mm"] == -1500
+        assert drones[1].executed == []  # LOITER in HOLD (shown as LOITER): holding already
         assert drones[2].executed == [fp.Command.abort()]  # forced disarm = emergency stop
         (version,) = of(got, "AUTOPILOT_VERSION", 1)
         assert version.capabilities & mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -933,7 +940,7 @@ def test_arducopter_style_modes_commands_and_requests(tmp_path):
             0, 2, 1, mavlink2.MAV_FRAME_LOCAL_NED, 0b110111111000, 5.0, -2.0, -3.0,
             0, 0, 0, 0, 0, 0, 0, 0,
         )  # fmt: skip
-        client.wait_for(lambda ms: len(drones[1].executed) == 2, 3.0)
+        client.wait_for(lambda ms: len(drones[1].executed) == 1, 3.0)
         assert drones[1].executed[-1] == fp.Command.goto(5000, -2000, -3000)
 
 
