@@ -130,9 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sil.add_argument(
         "--sitl", metavar="PATH",
-        help="--fc betaflight-sitl: start this SITL binary (obj/main/betaflight_SITL.elf), "
-        "provisioned for corequad, in a private network namespace with this run, and stop it "
-        "after (see docs/betaflight-sitl.md)",
+        help="--fc betaflight-sitl: start this SITL binary (obj/main/betaflight_SITL.elf), or "
+        "build it first in this Betaflight source tree (make TARGET=SITL), provisioned for "
+        "corequad, in a private network namespace with this run, and stop it after (see "
+        "docs/betaflight-sitl.md)",
     )  # fmt: skip
     sil.add_argument(
         "--sitl-dir", metavar="DIR",
@@ -697,11 +698,27 @@ def _sil_with_sitl(args: argparse.Namespace) -> int:
 
     try:
         if os.environ.get(sitl.IN_NAMESPACE_ENV) != "1":
-            return sitl.reexec_in_private_network(args.argv)
+            argv = list(args.argv)
+            if sitl.is_source_tree(args.sitl):  # a Betaflight tree: build SITL in it first
+                print(f"building SITL in {args.sitl} (make TARGET=SITL)…", flush=True)
+                binary = str(sitl.build(args.sitl))
+                argv = _with_option(argv, "--sitl", binary)
+            return sitl.reexec_in_private_network(argv)
         with sitl.running_sitl(args.sitl, args.sitl_dir):
             return _sil(args)
     except sitl.SitlError as exc:
         raise JobError(str(exc)) from None
+
+
+def _with_option(argv: list[str], option: str, value: str) -> list[str]:
+    """``argv`` with ``option``'s value replaced (``--opt VALUE`` or ``--opt=VALUE``)."""
+    out = list(argv)
+    for i, arg in enumerate(out):
+        if arg == option and i + 1 < len(out):
+            out[i + 1] = value
+        elif arg.startswith(option + "="):
+            out[i] = f"{option}={value}"
+    return out
 
 
 def _sil(args: argparse.Namespace) -> int:

@@ -59,7 +59,9 @@ __all__ = [
     "IN_NAMESPACE_ENV",
     "SITL_TIMER_SLACK_NS",
     "SitlError",
+    "build",
     "has_config_option",
+    "is_source_tree",
     "private_network_command",
     "provision",
     "provision_over_cli",
@@ -107,6 +109,58 @@ CLI_ENTER_TIMEOUT_S = 3.0
 
 class SitlError(Exception):
     """SITL could not be provisioned, started or isolated; the message says why."""
+
+
+SITL_BINARY = Path("obj/main/betaflight_SITL.elf")  # where `make TARGET=SITL` puts it
+BUILD_LOG = "corequad-sitl-build.log"
+_SUBMODULE_MARKERS = ("src/config/.git", "lib/modules/dronecan/libcanard/.git")
+
+
+def is_source_tree(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a Betaflight source tree (a Makefile and ``src/main``)."""
+    p = Path(path)
+    return p.is_dir() and (p / "Makefile").is_file() and (p / "src" / "main").is_dir()
+
+
+def build(tree: str | os.PathLike[str], *, jobs: int | None = None) -> Path:
+    """Build SITL in the Betaflight source ``tree`` with its own ``make TARGET=SITL`` and
+    return the binary. Two things a tree without its git submodules needs (an archive, a
+    shallow copy): an empty marker ``.git`` in ``src/config`` and
+    ``lib/modules/dronecan/libcanard``, or ``make`` tries to fetch them (SITL uses neither);
+    and, for 4.5 and older, ``ARM_SDK_DIR`` naming any directory, as their Makefile looks for
+    an ARM compiler even for SITL. The output goes to ``corequad-sitl-build.log`` in the
+    tree; :class:`SitlError` with its last lines if ``make`` fails."""
+    root = Path(tree).resolve()
+    if not is_source_tree(root):
+        raise SitlError(f"{root} is not a Betaflight source tree (no Makefile and src/main)")
+    make = shutil.which("make")
+    if make is None:
+        raise SitlError("building SITL needs make (and a C compiler)")
+    for marker in _SUBMODULE_MARKERS:
+        folder = (root / marker).parent
+        if not (root / marker).exists() and not any(folder.glob("*")):
+            folder.mkdir(parents=True, exist_ok=True)
+            (root / marker).touch()
+    cmd = [make, "TARGET=SITL", f"-j{jobs or os.cpu_count() or 1}"]
+    with tempfile.TemporaryDirectory(prefix="corequad-no-arm-sdk-") as no_sdk:
+        if "ARM_SDK_DIR" in _read(root / "mk" / "tools.mk"):
+            cmd.append(f"ARM_SDK_DIR={no_sdk}")
+        with (root / BUILD_LOG).open("w", encoding="utf-8") as log:
+            log.write(" ".join(cmd) + "\n")
+            log.flush()
+            done = subprocess.run(cmd, cwd=root, stdout=log, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        tail = _read(root / BUILD_LOG).strip().splitlines()[-3:]
+        raise SitlError(f"make TARGET=SITL failed in {root} (exit {done.returncode}): "
+                        + " | ".join(tail))  # fmt: skip
+    return _check_binary(root / SITL_BINARY)
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
 
 
 def _check_binary(path: str | os.PathLike[str]) -> Path:
