@@ -2,8 +2,9 @@
 
 The drone has a voltage and no current sensor (the thesis's 2S Li-Po pack, §2.3.7), so the
 charge is read from the voltage per cell, along the resting-voltage curve of a Li-Po cell as
-battery makers publish it (AMPOW's Li-Po voltage chart, blog.ampow.com/lipo-voltage-chart:
-4.20 V full, 3.85 V about half, 3.27 V empty at rest). In flight the pack sags under load,
+battery makers publish it (the widely copied table whose 0 % is 3.27 V, as in AMPOW's Li-Po
+voltage chart, blog.ampow.com/lipo-voltage-chart: 4.20 V full, 3.85 V about half; the points
+were not checked one by one against that page here). In flight the pack sags under load,
 so the percent reads low while the motors draw and recovers at rest; the commander's
 low-battery thresholds (``cmd.battery_low_v``, ``cmd.battery_critical_v``) stay in volts.
 
@@ -25,7 +26,7 @@ CELL_CURVE_MV: tuple[tuple[int, int], ...] = (
     (3910, 65), (3870, 60), (3850, 55), (3840, 50), (3820, 45), (3800, 40), (3790, 35),
     (3770, 30), (3750, 25), (3730, 20), (3710, 15), (3690, 10), (3610, 5), (3270, 0),
 )  # fmt: skip
-"""(cell mV at rest, % charge), falling: the AMPOW chart's points."""
+"""(cell mV at rest, % charge), falling: the published table's points."""
 
 
 def cell_percent(cell_mv: int) -> int:

@@ -200,6 +200,13 @@ class ServiceConnection:
         reply = self.request("status")
         return {k: v for k, v in reply.items() if k not in ("type", "id", "ok")}
 
+    def detach(self) -> tuple[socket.socket, bytes]:
+        """Hand over the socket and what was read past the last message (a client that runs
+        its own loop on it, ``groundstation.remote``); this connection is done with it."""
+        sock, rest = self._sock, bytes(self._buf)
+        self._buf.clear()
+        return sock, rest
+
     def close(self) -> None:
         with contextlib.suppress(OSError):
             self._sock.close()

@@ -57,7 +57,7 @@ from groundstation.link import (
     GroundStation,
     LinkEvent,
 )
-from groundstation.remote import RemoteGroundStation, ServiceLost
+from groundstation.remote import RemoteGroundStation
 from groundstation.service import FleetService, ServiceError, format_address
 from groundstation.session import (
     PROG,
@@ -66,8 +66,7 @@ from groundstation.session import (
     SessionOptions,
     add_service_options,
     add_session_options,
-    default_service_address,
-    service_running,
+    served_ground_station,
     start_service,
 )
 from protocol import fleet as fp
@@ -1054,12 +1053,11 @@ def open_session(args: argparse.Namespace) -> ConsoleSession:
     log (``session_start``) and the link, and serve other tools while the console runs
     (``--no-service``: open the port even beside a service, serve nothing).
     :class:`ConsoleError` if any of that fails."""
-    address = getattr(args, "service", None) or default_service_address()
-    if not getattr(args, "no_service", False) and service_running(address):
-        try:
-            remote = RemoteGroundStation(address, "console")
-        except ServiceLost as exc:
-            raise ConsoleError(str(exc), 1) from None
+    try:
+        remote = served_ground_station(args, "console")
+    except SessionError as exc:
+        raise ConsoleError(str(exc), exc.exit_code) from None
+    if remote is not None:
         return ConsoleSession(
             None, command_timeout=args.timeout, stale_after=args.stale, remote=remote
         )

@@ -124,7 +124,6 @@ from groundstation.fleet import (
     result_name,
 )
 from groundstation.link import GroundStation
-from groundstation.remote import RemoteGroundStation, ServiceLost
 from groundstation.service import FleetService, ServiceError, format_address
 from groundstation.session import (
     PROG,
@@ -133,9 +132,8 @@ from groundstation.session import (
     SessionOptions,
     add_service_options,
     add_session_options,
-    default_service_address,
     on_sigterm,
-    service_running,
+    served_ground_station,
     start_service,
 )
 from protocol import fleet as fp
@@ -1451,15 +1449,11 @@ def _connect_or_open(args: argparse.Namespace, prog: str) -> tuple[Any, Session 
     """The ground station the gateway drives: a running service's, as its client
     (:class:`groundstation.remote.RemoteGroundStation`), or a session of its own
     (``--no-service``, or no service runs). :class:`SessionError` if neither can be had."""
-    address = getattr(args, "service", None) or default_service_address()
-    if not getattr(args, "no_service", False) and service_running(address):
-        try:
-            remote = RemoteGroundStation(address, "gateway")
-        except ServiceLost as exc:
-            raise SessionError(str(exc)) from None
+    remote = served_ground_station(args, "gateway")
+    if remote is not None:
         hello = remote.hello
         print(
-            f"{prog}: a client of the corequad-gs service at {format_address(address)} "
+            f"{prog}: a client of the corequad-gs service at {format_address(remote.address)} "
             f"(port {hello.get('port')}, fleet {hello.get('fleet_id')}); the service keeps "
             "the link when the gateway stops",
             flush=True,

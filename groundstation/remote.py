@@ -30,13 +30,14 @@ from collections.abc import Callable
 from types import SimpleNamespace
 from typing import Any
 
-from groundstation.fleet import NO_ANSWER, DroneResult, DroneState, FleetEvent
+from groundstation.client import ServiceConnection, ServiceError, ServiceUnavailable
+from groundstation.fleet import NO_ANSWER, NOT_SENT, DroneResult, DroneState, FleetEvent
 from groundstation.service import format_address
 from protocol import fleet as fp
 
 __all__ = ["RemoteGroundStation", "RemoteHandle", "ServiceLost"]
 
-CONNECT_TIMEOUT_S = 1.0
+CONNECT_TIMEOUT_S = 1.0  # then up to 2 s more for the service's hello
 STATE_HZ = 2
 _PAYLOADS = {"telemetry": fp.Telemetry, "heartbeat": fp.Heartbeat}
 
@@ -168,7 +169,7 @@ class RemoteHandle:
         self.error, self.finished = why, True
         for drone in self.targets:
             result = DroneResult(drone)
-            result.status, result.reason = "not_sent", why
+            result.status, result.reason = NOT_SENT, why
             self.results[drone] = result
 
 
@@ -188,12 +189,12 @@ class RemoteGroundStation:
         self.name = name
         self.clock = clock
         try:
-            self._sock = socket.create_connection(address, timeout=connect_timeout)
-        except OSError as exc:
-            raise ServiceLost(
-                f"no corequad-gs service at {format_address(address)} ({exc.strerror or exc})"
-            ) from None
-        self._buf = bytearray()
+            conn = ServiceConnection(address, connect_timeout=connect_timeout)
+        except (ServiceUnavailable, ServiceError, TimeoutError) as exc:
+            raise ServiceLost(str(exc)) from None
+        self.hello = hello = conn.hello
+        self._sock, rest = conn.detach()
+        self._buf = bytearray(rest)
         self._out = bytearray()
         self._ids = itertools.count(1)
         self._pending: dict[int, RemoteHandle] = {}
@@ -201,39 +202,12 @@ class RemoteGroundStation:
         self._problems: list[str] = []
         self.lost: str | None = None  # why the service is gone
         self.state: dict[str, Any] = {}
-        hello = self._hello(connect_timeout + 2.0)
-        self.hello = hello
         self._sock.setblocking(False)
         self.link = _RemoteLink(self._sock, hello, address)
         self.fleet = _MirrorFleet(hello, clock)
         self.log = _RemoteLog(self)
         self._send("subscribe", state_hz=STATE_HZ, events=True, packets=True)
         self._flush()
-
-    def _hello(self, timeout: float) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while b"\n" not in self._buf:
-            self._sock.settimeout(max(0.01, deadline - time.monotonic()))
-            try:
-                data = self._sock.recv(65536)
-            except OSError:
-                data = b""
-            if not data or time.monotonic() > deadline:
-                self._sock.close()
-                raise ServiceLost(
-                    f"{format_address(self.address)} does not speak the service protocol"
-                )
-            self._buf += data
-        end = self._buf.index(b"\n")
-        line, self._buf = bytes(self._buf[:end]), self._buf[end + 1 :]
-        try:
-            hello = json.loads(line)
-        except json.JSONDecodeError:
-            hello = {}
-        if not isinstance(hello, dict) or hello.get("type") != "hello":
-            self._sock.close()
-            raise ServiceLost(f"{format_address(self.address)} does not speak the service protocol")
-        return hello
 
     # -- what the tools call ------------------------------------------------------------
 

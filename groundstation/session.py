@@ -37,6 +37,7 @@ from groundstation.link import (
     RelayLink,
 )
 from groundstation.log import DEFAULT_LOG_PATH, FleetLog
+from groundstation.remote import RemoteGroundStation, ServiceLost
 from groundstation.service import DEFAULT_ADDRESS, FleetService, format_address, parse_address
 from protocol import fleet as fp
 
@@ -54,6 +55,7 @@ __all__ = [
     "on_sigterm",
     "package_version",
     "reserve_session_epoch",
+    "served_ground_station",
     "service_running",
     "start_service",
     "warn",
@@ -244,6 +246,22 @@ def start_service(session: Session, args: argparse.Namespace, tool: str) -> Flee
     service.open()
     session.log.write("service_start", address=format_address(service.address), tool=tool)
     return service
+
+
+def served_ground_station(args: argparse.Namespace, tool: str) -> RemoteGroundStation | None:
+    """A running service's ground station for ``tool`` (a console, a gateway) as its client,
+    when one answers at ``--service`` (default :func:`default_service_address`) and
+    ``--no-service`` is not given; else None. :class:`SessionError` if it answers but cannot
+    be used."""
+    if getattr(args, "no_service", False):
+        return None
+    address = getattr(args, "service", None) or default_service_address()
+    if not service_running(address):
+        return None
+    try:
+        return RemoteGroundStation(address, tool)
+    except ServiceLost as exc:
+        raise SessionError(str(exc)) from None
 
 
 def load_key(options: SessionOptions, warn: Callable[[str], None] = warn) -> fp.FleetKey:

@@ -158,13 +158,13 @@ def test_send_exits_the_drones_fly_on_and_fail_safe_only_when_the_service_stops(
     port = ground.port.getsockname()[1]
     gateway = subprocess.Popen(
         [sys.executable, "-m", "groundstation.cli", "gateway", "--service", address,
-         "--mavlink", f"udpout:127.0.0.1:{port}", "--duration", "6",
-         "--tlog", str(tmp_path / "gw.tlog")],
+         "--mavlink", f"udpout:127.0.0.1:{port}", "--tlog", str(tmp_path / "gw.tlog")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         seen = mavlink_sees(ground)
         table = console_sees(address)
+        gateway.terminate()  # SIGTERM stops a gateway as Ctrl-C does: exit 0
         out, err = gateway.communicate(timeout=PATIENCE_S)
     finally:
         if gateway.poll() is None:
