@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import queue
 import re
@@ -36,16 +37,23 @@ import tempfile
 import threading
 import time
 
-STEPS: list[tuple[str, str, str | None, float | None]] = [
-    # (MAVProxy command, what its output must show, the drone's mode after, altitude ≥ m)
-    ("mode GUIDED", r"GUIDED>", "DISARMED", None),
-    ("arm throttle", r"COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", "ARMED", None),
-    ("takeoff 3", r"COMMAND_ACK: NAV_TAKEOFF: ACCEPTED", "HOLD", 2.7),
-    ("mode LOITER", r"LOITER>", "HOLD", 2.7),  # holding already: LOITER
-    ("mode GUIDED", r"GUIDED>", "GOTO", 2.7),  # GUIDED at its position: a GOTO to here
-    ("guided {lat} {lon} 3", r"MISSION_ACK|Guided", "GOTO", 2.7),  # 5 m north of home
-    ("mode LAND", r"LAND>", "LAND", None),
+Step = tuple[str, str, str | None, float | None, tuple[float, float] | None]
+STEPS: list[Step] = [
+    # (MAVProxy command, what its output must show, the drone's mode after, altitude ≥ m,
+    #  where it must then be: north, east m of home, within 0.5 m)
+    ("mode GUIDED", r"GUIDED>", "DISARMED", None, None),
+    ("arm throttle", r"COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", "ARMED", None, None),
+    ("takeoff 3", r"COMMAND_ACK: NAV_TAKEOFF: ACCEPTED", "HOLD", 2.7, None),
+    ("mode LOITER", r"LOITER>", "HOLD", 2.7, None),  # holding already: LOITER
+    ("mode GUIDED", r"GUIDED>", "GOTO", 2.7, None),  # GUIDED at its position: a GOTO to here
+    ("guided {lat} {lon} 3", r"MISSION_ACK|Guided", "GOTO", 2.7, (5.0, 0.0)),  # 5 m north
+    # a mission (MISSION_FILE): home, then 5 m east and back to east of home, at 3 m
+    ("wp load {mission}", r"Got MISSION_ACK: TYPE_MISSION: ACCEPTED", "GOTO", 2.7, None),
+    ("wp list", r"Saved 3 waypoints", "GOTO", 2.7, None),  # downloaded back
+    ("mode AUTO", r"AUTO>", "HOLD", 2.7, (0.0, 5.0)),  # flown: it holds at the last one
+    ("mode LAND", r"LAND>", "LAND", None, None),
 ]
+MISSION_NED = [(5.0, 5.0, -3.0), (0.0, 5.0, -3.0)]  # the mission's waypoints from home
 MODE_TIMEOUT_S = 40.0
 
 
@@ -198,37 +206,49 @@ def main(argv: list[str] | None = None) -> int:
         home = drone(service).get("home")
         if not home:
             raise RuntimeError("the drone reports no home: no geodetic goto to try")
-        from groundstation.gateway import ned_to_geodetic
+        from groundstation.geodesy import ned_to_geodetic
 
         lat, lon, _ = ned_to_geodetic(home[0], home[1], home[2], 5.0, 0.0, 0.0)
-        for command, expect, mode, alt in STEPS:
+        mission = os.path.join(work, "mission.txt")
+        with open(mission, "w") as f:  # QGC WPL 110, as MAVProxy's wp save writes it
+            f.write("QGC WPL 110\n")
+            f.write(f"0\t1\t0\t16\t0\t0\t0\t0\t{home[0]:.7f}\t{home[1]:.7f}\t{home[2]:.3f}\t1\n")
+            for seq, (n, e, d) in enumerate(MISSION_NED, start=1):
+                wlat, wlon, _ = ned_to_geodetic(home[0], home[1], home[2], n, e, d)
+                f.write(f"{seq}\t0\t3\t16\t0\t0\t0\t0\t{wlat:.7f}\t{wlon:.7f}\t{-d:.3f}\t1\n")
+        for command, expect, mode, alt, where in STEPS:
             assert mp.stdin is not None
-            command = command.format(lat=f"{lat:.7f}", lon=f"{lon:.7f}")
+            command = command.format(lat=f"{lat:.7f}", lon=f"{lon:.7f}", mission=mission)
             t0 = time.monotonic()
             mp.stdin.write(command + "\n")
             mp.stdin.flush()
             line, at = mp_out.wait_for(expect, 30)
             row = wait_drone(service, mode, alt, MODE_TIMEOUT_S)
-            if command.startswith("guided"):  # it flies there: 5 m north of home
+
+            def off(r: dict, where: tuple[float, float]) -> float:
+                n, e = (r.get("position_ned_m") or [math.inf, math.inf])[:2]
+                return math.hypot(n - where[0], e - where[1])
+
+            if where is not None:  # it flies there
                 deadline = time.monotonic() + MODE_TIMEOUT_S
-                while abs(((row.get("position_ned_m") or [0.0])[0]) - 5.0) > 0.5:
-                    if time.monotonic() > deadline:
-                        break
+                while off(row, where) > 0.5 and time.monotonic() < deadline:
                     time.sleep(0.5)
                     row = drone(service)
             got_mode, got_alt = row.get("mode"), row.get("altitude_m")
             ok = line is not None and (mode is None or got_mode == mode)
             ok = ok and (alt is None or (got_alt or 0.0) >= alt)
-            if command.startswith("guided"):
-                ok = ok and abs((row.get("position_ned_m") or [0.0])[0] - 5.0) <= 0.5
+            ok = ok and (where is None or off(row, where) <= 0.5)
             failures += not ok
+            if line is None:  # what MAVProxy said instead, for the report
+                print("  MAVProxy's last lines: " + " | ".join(mp_out.lines[-6:]), flush=True)
             ack = f"{(at - t0) * 1000:.0f} ms" if line and "COMMAND_ACK" in line else "–"
             if line and "COMMAND_ACK" in line:
                 acks.append(at - t0)
             alt_text = "?" if got_alt is None else f"{got_alt:.2f}"
-            north = (row.get("position_ned_m") or [float("nan")])[0]
-            print(f"| `{command}` | {line or 'NOTHING'} | {ack} | {got_mode}, {alt_text} m, "
-                  f"N {north:.2f} m "
+            north, east = (row.get("position_ned_m") or [math.nan, math.nan])[:2]
+            shown = command.replace(mission, "mission.txt")
+            print(f"| `{shown}` | {line or 'NOTHING'} | {ack} | {got_mode}, {alt_text} m, "
+                  f"N {north:.2f} E {east:.2f} m "
                   f"| {'yes' if ok else 'NO'} |", flush=True)  # fmt: skip
         if peer:
             times = [t for _, t in peer if t is not None]

@@ -79,6 +79,15 @@ Command table (the first row that applies answers; a dash means "not reached")
   ABORT: BUSY. Airborne: argument → the same target/mission in GOTO/MISSION:
   ALREADY_IN_MODE → FAILSAFE with a cause present: IN_FAILSAFE → in-flight sensor fault:
   SENSOR_UNHEALTHY → battery latch: BATTERY_LOW → no GNSS fix: NO_GNSS_FIX → GOTO/MISSION.
+- ``upload_mission(wps, speed, land)`` (the fleet's MISSION_UPLOAD: stored, not flown; in
+  any mode on the ground too): ABORT, MISSION: BUSY (hold first). Argument → the same
+  mission stored already: ALREADY_IN_MODE → stored (none clears it), resume point 0.
+- ``start_uploaded(first)`` (MISSION_START): as ``goto`` for the mode; no mission stored or
+  ``first`` beyond it: INVALID_ARGUMENT; flying it already from that waypoint (or resumed):
+  ALREADY_IN_MODE → the checks of ``goto`` → MISSION from waypoint ``first``
+  (``MISSION_RESUME``: where it stopped, from the start once it finished). It ends as
+  uploaded: HOLD, or LANDING at the last waypoint. :attr:`Commander.mission_progress` is the
+  waypoint it flies to (or resumes at); its length once finished.
 
 Failsafes
 ---------
@@ -173,7 +182,9 @@ __all__ = [
     "LINK_NEVER",
     "MAX_WAYPOINTS",
     "MISSIONS",
+    "MISSION_RESUME",
     "PREARM_FAULTS",
+    "UPLOAD_MAX_WAYPOINTS",
     "Commander",
     "Failsafe",
     "Mode",
@@ -268,6 +279,8 @@ BATTERY_UNMONITORED = -1  # State.battery_v: no voltage sensor (not a voltage: b
 
 LINK_NEVER = -(1 << 62)  # State.link_rx_us before the first ground packet
 MAX_WAYPOINTS = 32  # a mission fits a static array in C
+UPLOAD_MAX_WAYPOINTS = fleet.MISSION_MAX_ITEMS  # an uploaded mission: one fleet packet
+MISSION_RESUME = fleet.MISSION_RESUME  # start_uploaded(first): where the mission stopped
 
 # Built-in missions, NED metres from home. "square": thesis §4.2.6 — take off to −2 m, the
 # 10 m × 10 m square (north first), climbing to −4 m at (X, Y) = (10, 10).
@@ -424,6 +437,7 @@ class Commander:
         "_crit_v",
         "_cut_alt",
         "_debounce_us",
+        "_end_land",
         "_est_d",
         "_est_e",
         "_est_n",
@@ -460,6 +474,7 @@ class Commander:
         "_mode_since",
         "_motion",
         "_now",
+        "_on_uploaded",
         "_radius",
         "_rate",
         "_rate_rem",
@@ -485,7 +500,12 @@ class Commander:
         "_tgt_e",
         "_tgt_n",
         "_thrust",
+        "_up_land",
+        "_up_next",
+        "_up_speed",
+        "_up_wps",
         "_wp_i",
+        "_wp_speed",
         "_wps",
         "detail",
     )
@@ -564,6 +584,14 @@ class Commander:
         self._seg_speed = self._seg_hspeed = 0
         self._wps: tuple[tuple[int, int, int], ...] = ()
         self._wp_i = 0
+        self._wp_speed = self._mission_speed
+        self._end_land = False  # the mission flown ends LANDING (else HOLD)
+        # the uploaded mission (MISSION_UPLOAD), kept in RAM: a restart forgets it
+        self._up_wps: tuple[tuple[int, int, int], ...] = ()
+        self._up_speed = self._mission_speed
+        self._up_land = False
+        self._up_next = 0  # the waypoint it flies to, or resumes at
+        self._on_uploaded = False  # the mission flown is the uploaded one
         self.detail = 0
         sp = self._sp
         for name in Setpoint.FIELDS:
@@ -590,6 +618,17 @@ class Commander:
     def mission_index(self) -> int:
         """Index of the waypoint the mission is flying to (its length once finished)."""
         return self._wp_i
+
+    @property
+    def mission_progress(self) -> int:
+        """The uploaded mission's waypoint the drone flies to (or resumes at); its length
+        once finished."""
+        return self._up_next
+
+    @property
+    def mission_count(self) -> int:
+        """The uploaded mission's waypoints (0: none)."""
+        return len(self._up_wps)
 
     @property
     def faults(self) -> int:
@@ -721,6 +760,7 @@ class Commander:
         self._sp_yaw = yaw_q
         self._wps = (target,)
         self._wp_i = 0
+        self._on_uploaded = False
         self._start_segment(*target, speed_q)
         return self._accept()
 
@@ -738,10 +778,67 @@ class Commander:
         refusal = self._flight_checks()
         if refusal is not None:
             return refusal
-        self._set_mode(Mode.MISSION)
-        self._wps = wps
-        self._wp_i = 0
-        self._start_segment(*wps[0], self._mission_speed)
+        self._fly(wps, 0, self._mission_speed, False)
+        self._on_uploaded = False
+        return self._accept()
+
+    def upload_mission(
+        self,
+        mission: Sequence[Sequence[float]],
+        speed: float | None = None,
+        land: bool = False,
+    ) -> Result:
+        """Store a mission of 0..``UPLOAD_MAX_WAYPOINTS`` NED waypoints (metres from home;
+        none clears it) for :meth:`start_uploaded`, flown at ``speed`` m/s (default
+        ``cmd.mission_speed``) and ending in HOLD, or LANDING at the last one if ``land``."""
+        if self._mode is Mode.ABORT or self._mode is Mode.MISSION:
+            return self._answer(Result.BUSY)
+        try:
+            count = len(mission)
+        except TypeError:
+            return self._answer(Result.INVALID_ARGUMENT)
+        if count == 0:
+            wps: tuple[tuple[int, int, int], ...] | None = ()
+        elif count > UPLOAD_MAX_WAYPOINTS:
+            wps = None
+        else:
+            wps = self._parse_mission(mission)
+        speed_q = self._mission_speed if speed is None else _q16(speed)
+        if (
+            wps is None
+            or speed_q is None
+            or not self._goto_speed_min <= speed_q <= self._goto_speed_max
+        ):
+            return self._answer(Result.INVALID_ARGUMENT)
+        land = bool(land)
+        if (wps, speed_q, land) == (self._up_wps, self._up_speed, self._up_land):
+            return self._answer(Result.ALREADY_IN_MODE)
+        self._up_wps, self._up_speed, self._up_land = wps, speed_q, land
+        self._up_next = 0
+        return self._accept()
+
+    def start_uploaded(self, first: int = MISSION_RESUME) -> Result:
+        """Fly the uploaded mission from waypoint ``first`` (0-based), or from where it
+        stopped (``MISSION_RESUME``; from the start once it finished)."""
+        refusal = self._flight_command_mode()
+        if refusal is not None:
+            return refusal
+        count = len(self._up_wps)
+        if first == MISSION_RESUME:
+            first = self._up_next if self._up_next < count else 0
+            resumed = True
+        else:
+            resumed = False
+        if isinstance(first, bool) or not isinstance(first, int) or not 0 <= first < count:
+            return self._answer(Result.INVALID_ARGUMENT)
+        if self._mode is Mode.MISSION and self._on_uploaded and (resumed or first == self._wp_i):
+            return self._answer(Result.ALREADY_IN_MODE)
+        refusal = self._flight_checks()
+        if refusal is not None:
+            return refusal
+        self._fly(self._up_wps, first, self._up_speed, self._up_land)
+        self._on_uploaded = True
+        self._up_next = first
         return self._accept()
 
     # -- command helpers -------------------------------------------------------------------
@@ -837,6 +934,16 @@ class Commander:
         return checked  # type: ignore[return-value]
 
     # -- motion ------------------------------------------------------------------------------
+
+    def _fly(self, wps: tuple[tuple[int, int, int], ...], first: int, speed: int,
+             land: bool) -> None:  # fmt: skip
+        """MISSION along ``wps`` from waypoint ``first``."""
+        self._set_mode(Mode.MISSION)
+        self._wps = wps
+        self._wp_i = first
+        self._wp_speed = speed
+        self._end_land = land
+        self._start_segment(*wps[first], speed)
 
     def _set_mode(self, mode: Mode) -> None:
         self._mode = mode
@@ -1016,10 +1123,15 @@ class Commander:
         elif m is Mode.MISSION:
             if self._motion == _STILL and self._near(self._tgt_n, self._tgt_e, self._tgt_d):
                 self._wp_i += 1
-                if self._wp_i >= len(self._wps):
-                    self._set_mode(Mode.HOLD)
+                if self._on_uploaded:
+                    self._up_next = self._wp_i
+                if self._wp_i < len(self._wps):
+                    self._start_segment(*self._wps[self._wp_i], self._wp_speed)
+                elif self._end_land:
+                    self._set_mode(Mode.LANDING)
+                    self._descend(self._land_rate)
                 else:
-                    self._start_segment(*self._wps[self._wp_i], self._mission_speed)
+                    self._set_mode(Mode.HOLD)
         elif m is Mode.ABORT:
             if self._est_d > -self._cut_alt or self._landed(now):
                 self._set_mode(Mode.DISARMED)

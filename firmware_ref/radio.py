@@ -44,6 +44,9 @@ answer and the detail ``Commander.detail``):
 | ``yaw_cdeg, speed_mm_s``               | ``down_mm / 1000, yaw, speed)``: yaw None for      |
 |                                        | YAW_KEEP, else yaw_cdeg·π/18000 rad; speed None    |
 |                                        | for 0, else speed_mm_s / 1000                      |
+| MISSION_UPLOAD ``speed_mm_s, end,``    | ``upload_mission([(n/1000, e/1000, d/1000), …],``  |
+| ``waypoints``                          | ``speed, end == MISSION_END_LAND)``: speed as GOTO  |
+| MISSION_START ``first_item``           | ``start_uploaded(first_item)``                     |
 | PING                                   | none: ACCEPTED                                     |
 | any other code                         | none: UNSUPPORTED                                  |
 
@@ -69,6 +72,7 @@ Telemetry sources (``fw`` is the ``firmware_ref.firmware.Firmware``):
 | rssi_dbm, link_quality    | :attr:`last_rssi`, :attr:`link_quality`                   |
 | ground_age_ms             | now − :attr:`link_rx_us` (65535 if none yet)              |
 | uptime_ms                 | ``now_us // 1000`` (wraps at 2³²)                          |
+| mission_item, mission_count | ``fw.commander.mission_progress``, ``mission_count``     |
 
 Link quality: the share of the ground station's 1 Hz HEARTBEATs (§4.5, §7.2) received over
 the last 5 s — the ones unicast to this drone once the ground station has addressed it,
@@ -414,6 +418,12 @@ class RadioEndpoint:
             result = commander.goto(
                 cmd.north_mm / 1000, cmd.east_mm / 1000, cmd.down_mm / 1000, yaw, speed
             )
+        elif code == fleet.MISSION_UPLOAD:
+            speed = None if cmd.speed_mm_s == 0 else cmd.speed_mm_s / 1000
+            wps = [(n / 1000, e / 1000, d / 1000) for n, e, d in cmd.waypoints]
+            result = commander.upload_mission(wps, speed, cmd.end == fleet.MISSION_END_LAND)
+        elif code == fleet.MISSION_START:
+            result = commander.start_uploaded(cmd.first_item)
         else:
             return fleet.UNSUPPORTED, 0
         return FLEET_RESULT[result], _clamp(int(commander.detail), 0, _U32)
@@ -482,6 +492,8 @@ class RadioEndpoint:
             link_quality=self.link_quality,
             ground_age_ms=self._ground_age_ms(now),
             uptime_ms=(now // 1000) & _U32,
+            mission_item=_clamp(fw.commander.mission_progress, 0, 255),
+            mission_count=fw.commander.mission_count,
         )
 
     @staticmethod

@@ -131,6 +131,26 @@ def _metres(text: str) -> float:
     return _number(text, "metres")
 
 
+def _waypoint_number(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= fleet.MISSION_MAX_ITEMS:
+        raise argparse.ArgumentTypeError(
+            f"expected a waypoint number 1..{fleet.MISSION_MAX_ITEMS}, got {text!r}"
+        )
+    return value
+
+
+def _waypoint(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected N,E,D in metres (e.g. 5,0,-2), got {text!r}")
+    n, e, d = (_number(part, "metres") for part in parts)
+    return (n, e, d)
+
+
 # -- the parser -------------------------------------------------------------------------
 
 
@@ -270,6 +290,33 @@ def build_parser() -> argparse.ArgumentParser:
     goto.add_argument(
         "--speed", type=_metres, metavar="M/S", help="speed (default: the drone's own)"
     )
+    mission = actions.add_parser(
+        "mission",
+        parents=[send_common],
+        help="store a mission (waypoints of the home frame) on the drone; start flies it",
+        description=(
+            "Upload up to 16 waypoints (each --wp N,E,D, metres from home, down negative "
+            "above) to the drone: stored, not flown, on the ground too. 'send start' flies "
+            "it; the drone holds at the last waypoint (or lands with --land). No --wp clears "
+            "the drone's mission. Refused (BUSY) while the drone flies a mission."
+        ),
+    )
+    mission.add_argument(
+        "--wp", type=_waypoint, action="append", default=[], metavar="N,E,D",
+        help="a waypoint, metres (repeat in flying order; one starting with a minus sign "
+        "as --wp=-5,0,-2)",
+    )  # fmt: skip
+    mission.add_argument(
+        "--speed", type=_metres, metavar="M/S", help="speed (default: the drone's own)"
+    )
+    mission.add_argument("--land", action="store_true", help="land at the last waypoint")
+    start = actions.add_parser(
+        "start", parents=[send_common], help="fly the stored mission (the drone must be flying)"
+    )
+    start.add_argument(
+        "--from", dest="first", type=_waypoint_number, metavar="K",
+        help="from waypoint K (1 = the first; default: resume where it stopped)",
+    )  # fmt: skip
     actions.add_parser("arm", parents=[send_common], help="arm on the ground")
     actions.add_parser("disarm", parents=[send_common], help="disarm (refused in flight)")
     actions.add_parser("ping", parents=[send_common], help="ask for an ACK (round trip)")
@@ -371,6 +418,10 @@ def _command_args(args: argparse.Namespace) -> dict[str, Any]:
             "yaw_deg": args.yaw,
             "speed_m_s": args.speed,
         }
+    if args.action == "mission":
+        return {"waypoints": args.wp, "speed_m_s": args.speed, "land": args.land}
+    if args.action == "start":
+        return {"first": None if args.first is None else args.first - 1}
     return {}
 
 

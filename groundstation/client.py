@@ -349,6 +349,29 @@ class FleetClient:
     ) -> CommandResult:
         return await self.command("goto", drones, north_m=north, east_m=east, down_m=down, **kw)
 
+    async def mission(
+        self,
+        drones: Any,
+        waypoints: Any,
+        *,
+        speed: float | None = None,
+        land: bool = False,
+        **kw: Any,
+    ) -> CommandResult:
+        """Store ``waypoints`` ([north, east, down] metres of each drone's home frame, up to
+        ``protocol.fleet.MISSION_MAX_ITEMS``; none clears) on the drones; ``land``: land at
+        the last one (else hold). :meth:`start_mission` flies it."""
+        wps = [list(wp) for wp in waypoints]
+        return await self.command("mission", drones, waypoints=wps, speed_m_s=speed, land=land,
+                                  **kw)  # fmt: skip
+
+    async def start_mission(
+        self, drones: Any, first: int | None = None, **kw: Any
+    ) -> CommandResult:
+        """Fly the stored mission from waypoint ``first`` (0-based; None: resume where it
+        stopped). The drones must be flying."""
+        return await self.command("start", drones, first=first, **kw)
+
     async def status(self) -> dict[str, Any]:
         reply = await self.request("status")
         return {k: v for k, v in reply.items() if k not in ("type", "id", "ok")}

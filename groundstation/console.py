@@ -95,10 +95,7 @@ QUIT_CONFIRM_S = 5.0  # a second quit within this long quits with drones in the 
 MAX_LOG_LINES = 2000  # lines kept in the log pane (the fleet log keeps everything)
 MAX_HISTORY = 500
 
-_MISSION_UNSUPPORTED = (
-    "mission: not supported by the fleet protocol (it has no MISSION command); "
-    "fly a route with goto"
-)
+_MISSION_USAGE = "mission DRONES N,E,D [N,E,D …] [--speed M/S] [--land]"
 
 
 # -- typed commands -------------------------------------------------------------------------
@@ -138,7 +135,18 @@ _SPECS: dict[str, _Spec] = {
     "arm": _Spec("arm DRONES", "arm on the ground", "required"),
     "disarm": _Spec("disarm DRONES", "disarm (refused in flight)", "required"),
     "ping": _Spec("ping DRONES", "ask for an ACK (round trip)", "required"),
-    "mission": _Spec("mission DRONES NAME", "not supported by the fleet protocol", "none"),
+    "mission": _Spec(
+        _MISSION_USAGE,
+        f"store up to {fp.MISSION_MAX_ITEMS} waypoints (metres, home frame) on the drones; "
+        "start flies them; no waypoint clears",
+        "required",
+    ),
+    "start": _Spec(
+        "start DRONES [--from K]",
+        "fly the stored mission from waypoint K (default: resume where it stopped)",
+        "required",
+        options=("--from",),
+    ),
     "status": _Spec("status [DRONES]", "print each drone's state here", "filter"),
     "clear": _Spec("clear", "clear this pane", "none"),
     "help": _Spec("help [COMMAND]", "list the commands", "none"),
@@ -158,6 +166,7 @@ _FLEET_COMMANDS = {
     "arm": fp.ARM,
     "disarm": fp.DISARM,
     "ping": fp.PING,
+    "start": fp.MISSION_START,
 }
 
 
@@ -203,8 +212,7 @@ def _parse_number(name: str, text: str, what: str) -> float:
 def parse_command(line: str) -> ConsoleCommand | None:
     """Parse one typed line (``None`` if it is blank). :class:`CommandError` names what is
     wrong in one line: an unknown command, a bad drone id, a bad number, a missing or extra
-    argument, an unknown option, a value out of range, or ``mission`` (the protocol has no
-    MISSION command)."""
+    argument, an unknown option, a value out of range."""
     words = line.split()
     if not words:
         return None
@@ -214,9 +222,9 @@ def parse_command(line: str) -> ConsoleCommand | None:
         close = difflib.get_close_matches(name, COMMAND_NAMES, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else "; type help for the commands"
         raise CommandError(f"unknown command {words[0]!r}{hint}")
-    if name == "mission":
-        raise CommandError(_MISSION_UNSUPPORTED)
     rest = words[1:]
+    if name == "mission":
+        return _parse_mission(rest)
     if name == "help":
         if len(rest) > 1:
             raise CommandError(f"help: unexpected argument {rest[1]!r}")
@@ -269,9 +277,53 @@ def parse_command(line: str) -> ConsoleCommand | None:
     return ConsoleCommand(name, _fleet_command(name, numbers, options), drones)
 
 
+def _parse_mission(rest: list[str]) -> ConsoleCommand:
+    if not rest or rest[0].startswith("--"):
+        raise CommandError(f"mission: which drones? (usage: {_MISSION_USAGE})")
+    drones = _parse_drones("mission", rest[0])
+    waypoints: list[tuple[float, float, float]] = []
+    speed = None
+    land = False
+    i = 1
+    while i < len(rest):
+        word = rest[i]
+        option, eq, value = word.partition("=")
+        if option == "--land" and not eq:
+            land = True
+        elif option == "--speed":
+            if not eq:
+                i += 1
+                if i == len(rest):
+                    raise CommandError("mission: --speed needs a value")
+                value = rest[i]
+            speed = _parse_number("mission", value, "--speed (m/s)")
+        elif word.startswith("--"):
+            raise CommandError(f"mission: unknown option {option!r} (takes --speed, --land)")
+        else:
+            parts = word.split(",")
+            if len(parts) != 3:
+                raise CommandError(f"mission: bad waypoint {word!r}: give N,E,D in metres "
+                                   f"(usage: {_MISSION_USAGE})")  # fmt: skip
+            n, e, d = (_parse_number("mission", part, f"waypoint {word}") for part in parts)
+            waypoints.append((n, e, d))
+        i += 1
+    try:
+        cmd = commands.build("mission", waypoints=waypoints, speed_m_s=speed, land=land)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    return ConsoleCommand("mission", cmd, drones)
+
+
 def _fleet_command(name: str, numbers: list[float], options: dict[str, str]) -> fp.Command:
     code = _FLEET_COMMANDS[name]
     try:
+        if code == fp.MISSION_START:
+            if "--from" not in options:
+                return fp.Command.mission_start()
+            k = _parse_number(name, options["--from"], "--from (waypoint number)")
+            if k != int(k) or not 1 <= k <= fp.MISSION_MAX_ITEMS:
+                raise CommandError(f"start: --from must be 1..{fp.MISSION_MAX_ITEMS}, got {k:g}")
+            return fp.Command.mission_start(int(k) - 1)
         if code == fp.TAKEOFF:
             alt = DEFAULT_TAKEOFF_ALT_M
             if "--alt" in options:
@@ -809,54 +861,50 @@ class ConsoleApp(App[int], inherit_bindings=False):
 
     @staticmethod
     def _cells(row: dict[str, Any], compact: bool = False) -> dict[str, str]:
+        """The table's cells of one drone; ``compact``: the short forms of a narrow
+        terminal (percent only, one decimal, no spaces)."""
         # one frame for the fleet (from the first drone's home) where the homes are known
         pos = row.get("fleet_position_ned_m") or row["position_ned_m"]
-        if compact:
-            return ConsoleApp._compact_cells(row, pos)
-        battery = "-"
-        if row["battery_v"] is not None:
-            battery = f"{row['battery_v']:.2f} V"
-            if row["battery_percent"] is not None:
-                battery += f" {row['battery_percent']}%"
+        volts, percent = row["battery_v"], row["battery_percent"]
+        if compact and percent is not None:
+            battery = f"{percent}%"
+        elif volts is None:
+            battery = "-"
+        elif compact:
+            battery = f"{volts:.2f}V"
+        else:
+            battery = f"{volts:.2f} V" + ("" if percent is None else f" {percent}%")
         fix = row["gnss_fix"]
         gnss = "-"
         if fix is not None:
-            gnss = f"{fp.GNSS_FIX_NAMES.get(fix, str(fix))} {row['satellites']} sats"
-        link = f"{row['link_quality']}%"
-        if row["drone_link_quality"] is not None:
-            link += f" / {row['drone_link_quality']}%"
-        return {
-            "id": str(row["id"]),
-            "mode": row["mode"] or "-",
-            "position": "-" if pos is None else " / ".join(f"{v:.2f}" for v in pos),
-            "altitude": _fmt(row["altitude_m"]),
-            "battery": battery,
-            "gnss": gnss,
-            "link": link,
-            "heard": f"{row['last_heard_s']:.1f} s",
-            "health": ",".join(row["health"]) or "ok",
-        }
-
-    @staticmethod
-    def _compact_cells(row: dict[str, Any], pos: Any) -> dict[str, str]:
-        battery = "-"
-        if row["battery_percent"] is not None:
-            battery = f"{row['battery_percent']}%"
-        elif row["battery_v"] is not None:
-            battery = f"{row['battery_v']:.2f}V"
-        fix = row["gnss_fix"]
-        gnss = "-" if fix is None else f"{fp.GNSS_FIX_NAMES.get(fix, str(fix))} {row['satellites']}"
+            sats = f"{row['satellites']}" if compact else f"{row['satellites']} sats"
+            gnss = f"{fp.GNSS_FIX_NAMES.get(fix, str(fix))} {sats}"
         link = f"{row['link_quality']}"
-        link += "%" if row["drone_link_quality"] is None else f"/{row['drone_link_quality']}%"
+        if row["drone_link_quality"] is not None:
+            link += f"/{row['drone_link_quality']}%" if compact else (
+                f"% / {row['drone_link_quality']}%")  # fmt: skip
+        else:
+            link += "%"
+        mode = row["mode"] or "-"
+        mission = row.get("mission")
+        if mode == "MISSION" and mission is not None:
+            item, count = mission  # flying to waypoint item + 1 of count
+            mode += f" {min(item + 1, count)}/{count}"
+        if pos is None:
+            position = "-"
+        elif compact:
+            position = "/".join(f"{v:.1f}" for v in pos)
+        else:
+            position = " / ".join(f"{v:.2f}" for v in pos)
         return {
             "id": str(row["id"]),
-            "mode": row["mode"] or "-",
-            "position": "-" if pos is None else "/".join(f"{v:.1f}" for v in pos),
+            "mode": mode,
+            "position": position,
             "altitude": _fmt(row["altitude_m"]),
             "battery": battery,
             "gnss": gnss,
             "link": link,
-            "heard": f"{row['last_heard_s']:.1f}s",
+            "heard": f"{row['last_heard_s']:.1f}{'s' if compact else ' s'}",
             "health": ",".join(row["health"]) or "ok",
         }
 

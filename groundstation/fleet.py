@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from firmware_ref.params import PARAMS
+from groundstation.geodesy import geodetic_to_ned
 from protocol import fleet as fp
 from protocol import serial_link as sl
 from protocol.espnow import BROADCAST_MAC, format_mac
@@ -393,6 +394,16 @@ class DroneState:
         return None if t is None or t.battery_percent == 255 else t.battery_percent
 
     @property
+    def mission(self) -> tuple[int, int] | None:
+        """The uploaded mission's progress: (waypoint flown to or resumed at, waypoints);
+        the first equals the second once it finished. None without telemetry or with no
+        mission on the drone."""
+        t = self.telemetry
+        if t is None or t.mission_count == 0:
+            return None
+        return (t.mission_item, t.mission_count)
+
+    @property
     def gnss_fix(self) -> int | None:
         t = self.telemetry
         return None if t is None else t.gnss_fix
@@ -463,6 +474,7 @@ class DroneState:
             "reboots": self.reboots,
             "firmware": None if self.firmware is None else ".".join(map(str, self.firmware)),
             "home": _listed(self.home),
+            "mission": _listed(self.mission),
         }
 
     def __repr__(self) -> str:
@@ -473,28 +485,13 @@ def _listed(value: tuple[float, ...] | None) -> list[float] | None:
     return None if value is None else list(value)
 
 
-_WGS84_A = 6378137.0
-_WGS84_E2 = (1 / 298.257223563) * (2 - 1 / 298.257223563)
-
-
 def home_offset_ned(
     origin: tuple[float, float, float], home: tuple[float, float, float]
 ) -> tuple[float, float, float]:
     """NED metres of ``home`` (lat °, lon °, height m) from ``origin``, on the tangent plane
-    at the origin with WGS-84's radii of curvature there (millimetres over a field's few
-    hundred metres; the drones' homes are metres apart)."""
-    lat0, lon0, h0 = origin
-    lat, lon, h = home
-    phi = math.radians(lat0)
-    w = math.sqrt(1 - _WGS84_E2 * math.sin(phi) ** 2)
-    meridian = _WGS84_A * (1 - _WGS84_E2) / w**3  # north-south radius of curvature
-    normal = _WGS84_A / w  # east-west (prime vertical)
-    dlon = (lon - lon0 + 180.0) % 360.0 - 180.0
-    return (
-        math.radians(lat - lat0) * (meridian + h0),
-        math.radians(dlon) * (normal + h0) * math.cos(phi),
-        -(h - h0),
-    )
+    at the origin (:func:`groundstation.geodesy.geodetic_to_ned`; millimetres over a field's
+    few hundred metres; the drones' homes are metres apart)."""
+    return geodetic_to_ned(origin, *home)
 
 
 # -- commands ---------------------------------------------------------------------------------

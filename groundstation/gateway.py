@@ -45,7 +45,13 @@ Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
   ArduCopter's custom modes: LAND → fleet LAND; LOITER, BRAKE, POSHOLD → ACCEPTED at once
   in HOLD (shown as LOITER) or on the ground, else a GOTO to where the drone is; GUIDED → a
   GOTO to where it is from HOLD or MISSION (GOTO is shown as GUIDED), else ACCEPTED at once;
-  any other (RTL, AUTO, STABILIZE…) UNSUPPORTED.
+  AUTO → fleet MISSION_START resuming the stored mission where it stopped; any other (RTL,
+  STABILIZE…) UNSUPPORTED.
+- MAV_CMD_MISSION_START → fleet MISSION_START from item param1 (0 or 1: the first waypoint;
+  item 0 is home); param2 (the last item) is ignored.
+- The mission protocol (upload, download, clear, progress: MISSION_COUNT, MISSION_ITEM_INT,
+  MISSION_REQUEST_LIST, MISSION_CURRENT, MISSION_ITEM_REACHED…) over the fleet's
+  MISSION_UPLOAD: :mod:`groundstation.mavlink_mission` says what a mission may hold.
 - SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED with a position → fleet GOTO (the
   drone's home frame, as LOCAL_POSITION_NED); it has no COMMAND_ACK: a refusal is a STATUSTEXT.
 - A geodetic goto → fleet GOTO to the point's NED offset from the drone's home
@@ -55,7 +61,8 @@ Commands (COMMAND_LONG to system N, component 0 or MAV_COMP_ID_AUTOPILOT1):
   MAV_CMD_DO_REPOSITION (x, y degE7, z m; COMMAND_ACK; in a COMMAND_LONG:
   MAV_RESULT_COMMAND_INT_ONLY), SET_POSITION_TARGET_GLOBAL_INT with a position (no ACK),
   and MISSION_ITEM_INT with ``current`` 2, the "guided-mode waypoint" MAVProxy's ``guided
-  LAT LON ALT`` sends (answered with MISSION_ACK, ACCEPTED or ERROR, after the drone's ACK).
+  LAT LON ALT`` sends (answered with MISSION_ACK, ACCEPTED or ERROR, after the drone's ACK;
+  any other MISSION_ITEM_INT belongs to a mission upload).
 - MAV_CMD_REQUEST_MESSAGE for AUTOPILOT_VERSION (148) or HOME_POSITION (242),
   MAV_CMD_GET_HOME_POSITION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES → the message, then
   ACCEPTED (HOME_POSITION: TEMPORARILY_REJECTED while the drone has no home).
@@ -123,7 +130,9 @@ from groundstation.fleet import (
     describe_detail,
     result_name,
 )
+from groundstation.geodesy import geodetic_to_ned, ned_to_geodetic
 from groundstation.link import GroundStation
+from groundstation.mavlink_mission import MissionServer
 from groundstation.service import FleetService, ServiceError, format_address
 from groundstation.session import (
     PROG,
@@ -173,10 +182,6 @@ _IDLE_WAIT_S = 0.02  # longest wait when the link gives no descriptor to wait on
 _MAX_DATAGRAMS = 256  # read per endpoint per step (no starvation of the rest of the loop)
 _STATUSTEXT_LEN = 50
 
-# WGS-84
-WGS84_A = 6378137.0
-WGS84_F = 1 / 298.257223563
-WGS84_E2 = WGS84_F * (2 - WGS84_F)
 
 _ARMED_FLAG = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 _CUSTOM_FLAG = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -193,6 +198,7 @@ _SUPPORTED = frozenset(
         mavlink2.MAV_CMD_REQUEST_MESSAGE,
         mavlink2.MAV_CMD_GET_HOME_POSITION,
         mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        mavlink2.MAV_CMD_MISSION_START,
     }
 )
 _TEMPORARY = frozenset({fp.BUSY, fp.NO_GNSS_FIX, fp.STALE_COMMAND})
@@ -273,79 +279,6 @@ def _enum_name(enum: str, value: int) -> str:
 
 def _clamp(value: float, lo: int, hi: int) -> int:
     return max(lo, min(hi, round(value)))
-
-
-# -- geodesy ------------------------------------------------------------------------------
-
-
-def ned_to_geodetic(
-    home_lat_deg: float,
-    home_lon_deg: float,
-    home_alt_m: float,
-    north_m: float,
-    east_m: float,
-    down_m: float,
-) -> tuple[float, float, float]:
-    """(lat °, lon °, altitude m) of a point ``north_m``/``east_m``/``down_m`` from home.
-
-    A local flat-Earth conversion on the WGS-84 ellipsoid: the offsets are divided by the
-    radii of curvature at home (meridian M = a(1−e²)/W³ for north, prime vertical
-    N = a/W times cos φ for east, W = √(1 − e² sin² φ), both at the home's height), and the
-    altitude is home's minus ``down_m``. What the flat Earth ignores grows as the square of
-    the distance d from home: the tangent plane's rise above the ellipsoid, d²/2R (7 mm at
-    300 m, 8 cm at 1 km), and a straight east line's drift off the parallel, d²·tan φ/2R
-    (under 1 cm at 300 m at mid latitudes); plenty for a fleet flying in a field, not for
-    kilometres. Longitude wraps to −180…180°; latitude is clamped to ±90°."""
-    _check_finite(home_lat_deg=home_lat_deg, home_lon_deg=home_lon_deg, home_alt_m=home_alt_m,
-                  north_m=north_m, east_m=east_m, down_m=down_m)  # fmt: skip
-    _check_latitude("home_lat_deg", home_lat_deg)
-    meridian, normal, cos_phi = _radii(home_lat_deg, home_alt_m)
-    lat = home_lat_deg + math.degrees(north_m / meridian)
-    lon = home_lon_deg
-    if cos_phi > 1e-9:  # at a pole every longitude is the same point
-        lon += math.degrees(east_m / (normal * cos_phi))
-    lon = (lon + 180.0) % 360.0 - 180.0
-    return max(-90.0, min(90.0, lat)), lon, home_alt_m - down_m
-
-
-def _check_finite(**values: Any) -> None:
-    for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name}: expected a finite number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name}: expected a finite number, got {value!r}")
-
-
-def _check_latitude(name: str, lat_deg: float) -> None:
-    if not -90 <= lat_deg <= 90:
-        raise ValueError(f"{name}: {lat_deg!r} is outside -90..90")
-
-
-def _radii(lat_deg: float, height_m: float) -> tuple[float, float, float]:
-    """(meridian radius, prime-vertical radius, cos φ) at ``lat_deg`` and ``height_m``."""
-    phi = math.radians(lat_deg)
-    sin_phi = math.sin(phi)
-    w = math.sqrt(1 - WGS84_E2 * sin_phi * sin_phi)
-    meridian = WGS84_A * (1 - WGS84_E2) / w**3 + height_m
-    normal = WGS84_A / w + height_m
-    return meridian, normal, math.cos(phi)
-
-
-def geodetic_to_ned(
-    home: tuple[float, float, float], lat_deg: float, lon_deg: float, alt_m: float
-) -> tuple[float, float, float]:
-    """The inverse of :func:`ned_to_geodetic`: (north, east, down) m of the point at
-    ``lat_deg``/``lon_deg`` and ``alt_m`` (above mean sea level) from ``home`` (lat °, lon °,
-    height m), with the same radii of curvature; the longitude difference is taken the short
-    way round (across ±180°)."""
-    home_lat, home_lon, home_alt = home
-    _check_finite(lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m)
-    _check_latitude("lat_deg", lat_deg)
-    meridian, normal, cos_phi = _radii(home_lat, home_alt)
-    north = math.radians(lat_deg - home_lat) * meridian
-    d_lon = (lon_deg - home_lon + 180.0) % 360.0 - 180.0
-    east = math.radians(d_lon) * normal * cos_phi
-    return north, east, home_alt - alt_m
 
 
 def global_goto(
@@ -527,6 +460,11 @@ def fleet_command_for(
         return fp.Command.abort() if p[0] >= 0.5 else mavlink2.MAV_RESULT_DENIED
     if command == mavlink2.MAV_CMD_DO_SET_MODE:
         return _set_mode(int(p[0]), int(p[1]), drone)
+    if command == mavlink2.MAV_CMD_MISSION_START:
+        first = p[0]
+        if not math.isfinite(first) or not 0 <= first <= fp.MISSION_MAX_ITEMS:
+            return mavlink2.MAV_RESULT_DENIED
+        return fp.Command.mission_start(max(int(first), 1) - 1)  # item 0 is home
     return mavlink2.MAV_RESULT_UNSUPPORTED
 
 
@@ -541,6 +479,8 @@ def _set_mode(base_mode: int, custom_mode: int, drone: DroneState | None) -> fp.
         return mavlink2.MAV_RESULT_DENIED
     if custom_mode == COPTER_LAND:
         return fp.Command.land()
+    if custom_mode == COPTER_AUTO:
+        return fp.Command.mission_start()  # resume the stored mission where it stopped
     if custom_mode == COPTER_GUIDED:
         if drone is None or drone.mode not in (_HOLD, _MISSION):
             return mavlink2.MAV_RESULT_ACCEPTED
@@ -586,7 +526,7 @@ class _Request:
 
 _HANDLED = frozenset({"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "PARAM_REQUEST_LIST",
                       "PARAM_REQUEST_READ", "SET_POSITION_TARGET_LOCAL_NED",
-                      "SET_POSITION_TARGET_GLOBAL_INT", "MISSION_ITEM_INT"})  # fmt: skip
+                      "SET_POSITION_TARGET_GLOBAL_INT"}) | MissionServer.HANDLED  # fmt: skip
 _ABOVE_HOME = frozenset({mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                          mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})  # fmt: skip
 _ABOVE_MSL = frozenset({mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_GLOBAL_INT})
@@ -905,6 +845,7 @@ class MavlinkGateway:
         self.duplicates = 0  # repeated COMMAND_LONGs joined to the pending one
         self._problems_at = 0.0
         self._problems_told: set[str] = set()
+        self.missions = MissionServer(self._send, self._mission_command, self._statustext)
 
     # -- running
 
@@ -929,6 +870,7 @@ class MavlinkGateway:
             self._tell_problems()
         self._receive(now)
         self._resolve(now)
+        self.missions.step(now)
         self._stream(now)
         if self.tlog is not None:
             self.tlog.flush()
@@ -1009,6 +951,7 @@ class MavlinkGateway:
                 if at is not None and now - at <= TELEMETRY_STALE_S:
                     for msg in telemetry_messages(drone, now):
                         self._send(drone_id, msg, now)
+                    self.missions.progress(drone, now)
                 system.next_stream = _next(system.next_stream, period, now)
 
     def _tell_problems(self) -> None:
@@ -1071,8 +1014,14 @@ class MavlinkGateway:
         if name == "SET_POSITION_TARGET_LOCAL_NED":
             self._position_target(msg, drones, src, now)
             return
-        if name in ("SET_POSITION_TARGET_GLOBAL_INT", "MISSION_ITEM_INT"):
+        guided = name == "MISSION_ITEM_INT" and msg.current == GUIDED_WAYPOINT
+        if name == "SET_POSITION_TARGET_GLOBAL_INT" or guided:
             self._global_target(msg, drones, src, now)
+            return
+        if name in MissionServer.HANDLED:
+            if msg.target_system == 0:
+                return  # a mission is one vehicle's: not for every system at once
+            self.missions.handle(msg, self.fleet.drones[drones[0]], src, now)
             return
         command = msg.command
         if name == "COMMAND_INT" and command == mavlink2.MAV_CMD_DO_REPOSITION:
@@ -1258,8 +1207,8 @@ class MavlinkGateway:
         name = msg.get_type()
         mission = name == "MISSION_ITEM_INT"
         if mission:
-            if msg.current != GUIDED_WAYPOINT or msg.command != mavlink2.MAV_CMD_NAV_WAYPOINT:
-                for drone in drones:  # a mission upload: the fleet protocol has no missions
+            if msg.command != mavlink2.MAV_CMD_NAV_WAYPOINT:
+                for drone in drones:
                     self._mission_ack(drone, src, mavlink2.MAV_MISSION_UNSUPPORTED, now)
                 return
             lat, lon, alt = msg.x, msg.y, msg.z
@@ -1305,6 +1254,14 @@ class MavlinkGateway:
         if mission_ack:
             for request in self.pending[before:]:
                 request.mission_ack = True
+
+    def _mission_command(self, cmd: fp.Command, drone: int) -> CommandHandle:
+        """Send a mission's fleet command (for :class:`MissionServer`)."""
+        handle = self.gs.command(cmd, [drone], timeout=self.command_timeout)
+        self._note(f"MAVLink mission: {cmd.command_name} to system {drone}", "mavlink_command",
+                   quiet=True, command=cmd.command_name, drones=[drone],
+                   fleet_command=cmd.command_name, handle=handle.id)  # fmt: skip
+        return handle
 
     def _mission_ack(self, drone: int, requester: tuple[int, int], result: int, now: float) -> None:
         self._send(

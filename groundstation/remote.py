@@ -233,7 +233,7 @@ class RemoteGroundStation:
         self._pending[rid] = handle
         self.fleet.active.append(handle)
         fields: dict[str, Any] = {
-            "fleet_command": {"command": cmd.command, "params": dict(cmd.params)},
+            "fleet_command": {"command": cmd.command, "params": _json_params(cmd)},
             "drones": targets,
         }
         if timeout is not None:
@@ -451,3 +451,11 @@ def _jsonable(fields: dict[str, Any]) -> dict[str, Any]:
             value = repr(value)
         out[key] = value
     return out
+
+
+def _json_params(cmd: fp.Command) -> dict[str, Any]:
+    """A command's arguments for the service's JSON (waypoints as lists)."""
+    params: dict[str, Any] = dict(cmd.params)
+    if "waypoints" in params:
+        params["waypoints"] = [list(wp) for wp in params["waypoints"]]
+    return params

@@ -647,12 +647,22 @@ def _started(pending: _Pending) -> dict[str, Any]:
 
 
 def _fleet_command(raw: Any) -> fp.Command:
-    """``{"command": CODE, "params": {NAME: INT}}`` as a :class:`protocol.fleet.Command`."""
+    """``{"command": CODE, "params": {NAME: INT}}`` as a :class:`protocol.fleet.Command`
+    (MISSION_UPLOAD's ``waypoints``: a list of [north_mm, east_mm, down_mm])."""
     if not isinstance(raw, dict):
         raise ValueError("fleet_command: expected an object")
     code, params = raw.get("command"), raw.get("params") or {}
+
+    def integer(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    def waypoints(v: Any) -> bool:
+        return isinstance(v, list) and all(
+            isinstance(wp, list) and all(integer(c) for c in wp) for wp in v
+        )
+
     if not isinstance(params, dict) or not all(
-        isinstance(v, int) and not isinstance(v, bool) for v in params.values()
+        integer(v) or (k == "waypoints" and waypoints(v)) for k, v in params.items()
     ):
         raise ValueError("fleet_command: params must map names to integers")
     if isinstance(code, bool) or not isinstance(code, int):

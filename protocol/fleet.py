@@ -71,6 +71,12 @@ __all__ = [
     "MALFORMED",
     "MAX_COMMAND_ARGS",
     "MAX_PACKET_LEN",
+    "MISSION_END_HOLD",
+    "MISSION_END_LAND",
+    "MISSION_MAX_ITEMS",
+    "MISSION_RESUME",
+    "MISSION_START",
+    "MISSION_UPLOAD",
     "MODE_NAMES",
     "NOT_ARMED",
     "NOT_FLYING",
@@ -123,7 +129,8 @@ __all__ = [
 # -- constants -------------------------------------------------------------------------------
 
 FLEET_MAGIC = b"CQ"
-FLEET_VERSION = 2  # 2: COMMAND carries original_seq (a retransmission names its first attempt)
+FLEET_VERSION = 3  # 3: MISSION_UPLOAD/MISSION_START, TELEMETRY mission_item/mission_count
+# (2: COMMAND carries original_seq, a retransmission names its first attempt)
 HEADER_LEN = 26
 TAG_LEN = 16
 FLEET_KEY_LEN = 32
@@ -148,6 +155,8 @@ GOTO = 4
 ARM = 5
 DISARM = 6
 PING = 7
+MISSION_UPLOAD = 8
+MISSION_START = 9
 COMMAND_NAMES = {
     TAKEOFF: "TAKEOFF",
     LAND: "LAND",
@@ -156,12 +165,18 @@ COMMAND_NAMES = {
     ARM: "ARM",
     DISARM: "DISARM",
     PING: "PING",
+    MISSION_UPLOAD: "MISSION_UPLOAD",
+    MISSION_START: "MISSION_START",
 }
 # Commands a drone may execute without a fresh echo: they only make a flight end sooner
 # (or do nothing), so a delayed or broadcast copy is never worse than the original.
 FRESH_ECHO_EXEMPT = frozenset({LAND, ABORT, PING})
 YAW_KEEP = 0x7FFF  # GOTO yaw_cdeg: keep the current heading
 HOME_UNKNOWN = -(1 << 31)  # HEARTBEAT home_lat_e7/home_lon_e7/home_alt_mm: no home set
+MISSION_MAX_ITEMS = 16  # waypoints of one MISSION_UPLOAD: 9 + 4 + 16 × 12 = 205 payload bytes
+MISSION_END_HOLD = 0  # MISSION_UPLOAD end: hold at the last waypoint
+MISSION_END_LAND = 1  # ... land there
+MISSION_RESUME = 255  # MISSION_START first_item: carry on where the uploaded mission stopped
 
 # ACK result codes
 ACCEPTED = 0
@@ -489,6 +504,7 @@ class _StructPayload:
     __slots__ = ()
     TYPE: ClassVar[int]
     FIELDS: ClassVar[tuple[_Field, ...]]
+    DEFAULTS: ClassVar[dict[str, int]] = {}  # fields that may be left out, and their value
     _STRUCT: ClassVar[struct.Struct]
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
@@ -501,9 +517,10 @@ class _StructPayload:
         if unknown:
             raise ValueError(f"{sorted(unknown)[0]}: not a field of {type(self).__name__}")
         for field in self.FIELDS:
-            if field[0] not in values:
+            value = values.get(field[0], self.DEFAULTS.get(field[0]))
+            if value is None:
                 raise ValueError(f"{field[0]}: missing")
-            setattr(self, field[0], _check_int(field, values[field[0]]))
+            setattr(self, field[0], _check_int(field, value))
 
     @property
     def name(self) -> str:
@@ -541,7 +558,9 @@ class _StructPayload:
 
 
 class Telemetry(_StructPayload):
-    """TELEMETRY (drone → ground, 10 Hz): mode, NED state, attitude, battery, GNSS, link."""
+    """TELEMETRY (drone → ground, 10 Hz): mode, NED state, attitude, battery, GNSS, link,
+    the uploaded mission's progress (``mission_item`` of ``mission_count``; both 0 by
+    default: no mission)."""
 
     TYPE = TELEMETRY
     FIELDS = (
@@ -564,7 +583,10 @@ class Telemetry(_StructPayload):
         _f("link_quality", "B", 0, 100, 255),
         _f("ground_age_ms", "H"),
         _f("uptime_ms", "I"),
+        _f("mission_item", "B"),
+        _f("mission_count", "B", 0, MISSION_MAX_ITEMS),
     )
+    DEFAULTS: ClassVar[dict[str, int]] = {"mission_item": 0, "mission_count": 0}  # no mission
     __slots__ = tuple(f[0] for f in FIELDS)
 
 
@@ -611,6 +633,11 @@ _GOTO_ARGS: tuple[_Field, ...] = (
     _f("yaw_cdeg", "h", -18000, 18000, YAW_KEEP),
     _f("speed_mm_s", "H"),
 )
+_MISSION_UPLOAD_ARGS: tuple[_Field, ...] = (
+    _f("speed_mm_s", "H"),
+    _f("end", "B", MISSION_END_HOLD, MISSION_END_LAND),
+    _f("count", "B", 0, MISSION_MAX_ITEMS),
+)
 _COMMAND_ARGS: dict[int, tuple[_Field, ...]] = {
     TAKEOFF: _TAKEOFF_ARGS,
     LAND: (),
@@ -619,11 +646,37 @@ _COMMAND_ARGS: dict[int, tuple[_Field, ...]] = {
     ARM: (),
     DISARM: (),
     PING: (),
+    MISSION_UPLOAD: _MISSION_UPLOAD_ARGS,
+    MISSION_START: (_f("first_item", "B", 0, MISSION_MAX_ITEMS - 1, MISSION_RESUME),),
 }
 _COMMAND_HEAD = struct.Struct("<BQ")  # command code, original_seq
 _COMMAND_STRUCTS = {
     c: struct.Struct("<" + "".join(f[1] for f in spec)) for c, spec in _COMMAND_ARGS.items()
 }
+# MISSION_UPLOAD's arguments end in ``count`` repetitions of this group (its ``waypoints``)
+_WAYPOINT_FIELDS: tuple[_Field, ...] = (_f("north_mm", "i"), _f("east_mm", "i"), _f("down_mm", "i"))
+_WAYPOINT = struct.Struct("<iii")
+MAX_DEFINED_ARGS = _COMMAND_STRUCTS[MISSION_UPLOAD].size + MISSION_MAX_ITEMS * _WAYPOINT.size
+
+
+def _check_waypoints(value: Any) -> tuple[tuple[int, int, int], ...]:
+    try:
+        wps = tuple(tuple(wp) for wp in value)
+    except TypeError:
+        raise ValueError(
+            f"waypoints: expected (north_mm, east_mm, down_mm) triples, got {value!r}"
+        ) from None
+    if len(wps) > MISSION_MAX_ITEMS:
+        raise ValueError(f"waypoints: at most {MISSION_MAX_ITEMS}, got {len(wps)}")
+    out = []
+    for i, wp in enumerate(wps):
+        if len(wp) != 3:
+            raise ValueError(f"waypoints[{i}]: expected (north_mm, east_mm, down_mm), got {wp!r}")
+        try:
+            out.append(tuple(_check_int(f, v) for f, v in zip(_WAYPOINT_FIELDS, wp, strict=True)))
+        except ValueError as exc:
+            raise ValueError(f"waypoints[{i}].{exc}") from None
+    return tuple(out)  # type: ignore[return-value]
 
 
 class Command:
@@ -670,16 +723,30 @@ class Command:
         if args is not None:
             raise ValueError(f"args: {COMMAND_NAMES[command]} takes named arguments, not bytes")
         names = [f[0] for f in spec]
+        waypoints: tuple[tuple[int, int, int], ...] | None = None
+        if command == MISSION_UPLOAD:
+            # ``count`` is the length of ``waypoints``, not an argument of its own
+            names.remove("count")
+            names.append("waypoints")
+            if "waypoints" in params:
+                waypoints = _check_waypoints(params["waypoints"])
+                params = {**params, "count": len(waypoints)}
+                names.append("count")
         unknown = set(params) - set(names)
         if unknown:
             raise ValueError(f"{sorted(unknown)[0]}: not an argument of {COMMAND_NAMES[command]}")
-        checked = {}
+        checked: dict[str, Any] = {}
         for field in spec:
             if field[0] not in params:
-                raise ValueError(f"{field[0]}: missing for {COMMAND_NAMES[command]}")
+                missing = "waypoints" if field[0] == "count" else field[0]
+                raise ValueError(f"{missing}: missing for {COMMAND_NAMES[command]}")
             checked[field[0]] = _check_int(field, params[field[0]])
-        self.params = checked
         self.args = _COMMAND_STRUCTS[command].pack(*checked.values())
+        if waypoints is not None:
+            del checked["count"]
+            checked["waypoints"] = waypoints
+            self.args += b"".join(_WAYPOINT.pack(*wp) for wp in waypoints)
+        self.params = checked
 
     # Constructors for the defined commands
     @classmethod
@@ -724,6 +791,24 @@ class Command:
     @classmethod
     def ping(cls) -> Command:
         return cls(PING)
+
+    @classmethod
+    def mission_upload(
+        cls,
+        waypoints: Any,
+        speed_mm_s: int = 0,
+        end: int = MISSION_END_HOLD,
+    ) -> Command:
+        """Store a mission of 0..``MISSION_MAX_ITEMS`` NED waypoints (mm, the drone's home
+        frame; none clears it), flown at ``speed_mm_s`` (0: the drone's own) and ending with
+        ``end`` (hold or land at the last one)."""
+        return cls(MISSION_UPLOAD, speed_mm_s=speed_mm_s, end=end, waypoints=waypoints)
+
+    @classmethod
+    def mission_start(cls, first_item: int = MISSION_RESUME) -> Command:
+        """Fly the stored mission from waypoint ``first_item`` (0-based), or
+        ``MISSION_RESUME``: from where it stopped."""
+        return cls(MISSION_START, first_item=first_item)
 
     def retry_of(self, original_seq: int) -> Command:
         """This command as a retransmission of the attempt sent with ``original_seq``."""
@@ -781,14 +866,23 @@ class Command:
             if len(args) > MAX_COMMAND_ARGS:
                 raise FleetFormatError(MALFORMED, f"{len(args)} argument bytes")
             return cls(command, args, original_seq=original_seq)
-        if len(args) != packer.size:
+        size = packer.size
+        if command == MISSION_UPLOAD and len(args) >= size:
+            size += args[size - 1] * _WAYPOINT.size  # count × waypoint
+        if len(args) != size:
             raise FleetFormatError(
                 MALFORMED,
-                f"{COMMAND_NAMES[command]} takes {packer.size} argument bytes, got {len(args)}",
+                f"{COMMAND_NAMES[command]} takes {size} argument bytes, got {len(args)}",
             )
         names = (f[0] for f in _COMMAND_ARGS[command])
         try:
-            values = dict(zip(names, packer.unpack(args), strict=True))
+            values: dict[str, Any] = dict(zip(names, packer.unpack_from(args), strict=True))
+            if command == MISSION_UPLOAD:
+                count = values.pop("count")
+                values["waypoints"] = [
+                    _WAYPOINT.unpack_from(args, packer.size + i * _WAYPOINT.size)
+                    for i in range(count)
+                ]
             return cls(command, original_seq=original_seq, **values)
         except ValueError as exc:
             raise FleetFormatError(MALFORMED, str(exc)) from None
@@ -816,7 +910,7 @@ _PAYLOAD_CLASSES: dict[int, Any] = {
 }
 # (shortest, longest) payload of each type
 PAYLOAD_LENGTHS = {
-    COMMAND: (_COMMAND_HEAD.size, _COMMAND_HEAD.size + MAX_COMMAND_ARGS),
+    COMMAND: (_COMMAND_HEAD.size, _COMMAND_HEAD.size + max(MAX_COMMAND_ARGS, MAX_DEFINED_ARGS)),
     ACK: (Ack._STRUCT.size,) * 2,
     TELEMETRY: (Telemetry._STRUCT.size,) * 2,
     HEARTBEAT: (Heartbeat._STRUCT.size,) * 2,

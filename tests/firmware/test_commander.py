@@ -21,8 +21,10 @@ from firmware_ref.commander import (
     GROUND_MODES,
     LINK_NEVER,
     MAX_WAYPOINTS,
+    MISSION_RESUME,
     MISSIONS,
     PREARM_FAULTS,
+    UPLOAD_MAX_WAYPOINTS,
     Commander,
     Failsafe,
     Mode,
@@ -698,6 +700,75 @@ def test_failsafe_landing_ends_landed_and_disarms():
     r.until(lambda sp: sp.mode == Mode.DISARMED, 6)
 
 
+# -- uploaded missions (MISSION_UPLOAD, MISSION_START) -----------------------------------------
+
+LEG = [(4.0, 0.0, -2.0), (4.0, 4.0, -3.0), (0.0, 4.0, -3.0)]
+
+
+def test_an_uploaded_mission_is_stored_on_the_ground_and_flown_on_start():
+    r = rig_in("DISARMED")
+    assert r.c.upload_mission(LEG) is Result.ACCEPTED
+    assert r.c.mode is Mode.DISARMED and (r.c.mission_count, r.c.mission_progress) == (3, 0)
+    assert r.c.upload_mission(LEG) is Result.ALREADY_IN_MODE  # the same mission again
+    assert r.c.start_uploaded() is Result.NOT_ARMED
+    assert r.c.arm() is Result.ACCEPTED
+    assert r.c.start_uploaded() is Result.NOT_FLYING
+    assert r.c.takeoff(2.0) is Result.ACCEPTED
+    r.until(lambda sp: sp.mode == Mode.HOLD)
+    assert r.c.start_uploaded(3) is Result.INVALID_ARGUMENT  # beyond the mission
+    assert r.c.start_uploaded() is Result.ACCEPTED
+    assert r.c.mode is Mode.MISSION
+    assert r.c.start_uploaded() is Result.ALREADY_IN_MODE
+    assert r.c.upload_mission([]) is Result.BUSY  # not while it is flown
+    progress = [r.c.mission_progress]
+    while r.c.mode is Mode.MISSION:
+        r.tick()
+        if r.c.mission_progress != progress[-1]:
+            progress.append(r.c.mission_progress)
+        assert r.t < 100 * S
+    assert progress == [0, 1, 2, 3]
+    assert r.c.mode is Mode.HOLD
+    assert (m(r.sp.pos_n), m(r.sp.pos_e), m(r.sp.pos_d)) == (0.0, 4.0, -3.0)
+
+
+def test_an_uploaded_mission_resumes_where_it_stopped_and_can_end_landing():
+    r = rig_in("HOLD")
+    assert r.c.upload_mission(LEG, speed=2.0, land=True) is Result.ACCEPTED
+    assert r.c.start_uploaded(0) is Result.ACCEPTED
+    r.until(lambda sp: r.c.mission_progress == 1)
+    assert r.c.goto(0.0, 0.0, -2.0) is Result.ACCEPTED  # the operator takes over
+    assert r.c.mode is Mode.GOTO and r.c.mission_progress == 1
+    assert r.c.start_uploaded(MISSION_RESUME) is Result.ACCEPTED
+    assert (r.c.mode, r.c.mission_index) == (Mode.MISSION, 1)  # towards waypoint 1 again
+    assert r.c.start_uploaded(1) is Result.ALREADY_IN_MODE
+    r.until(lambda sp: sp.mode == Mode.LANDING, 60)
+    assert r.c.mission_progress == 3
+    assert (m(r.sp.pos_n), m(r.sp.pos_e)) == (0.0, 4.0)  # lands at the last waypoint
+    r.until(lambda sp: sp.mode == Mode.LANDED, 60)
+    assert r.c.start_uploaded() is Result.NOT_FLYING
+    assert r.c.takeoff(2.0) is Result.ACCEPTED
+    r.until(lambda sp: sp.mode == Mode.HOLD)
+    assert r.c.start_uploaded() is Result.ACCEPTED  # finished: resume starts it again
+    assert r.c.mission_index == 0
+
+
+def test_uploaded_mission_arguments_are_checked():
+    r = rig_in("HOLD")
+    far = P["cmd.max_radius"] + 1.0
+    assert r.c.upload_mission([(far, 0.0, -2.0)]) is Result.INVALID_ARGUMENT  # geofence
+    assert r.c.upload_mission([(0.0, 0.0, -2.0)] * (UPLOAD_MAX_WAYPOINTS + 1)) is (
+        Result.INVALID_ARGUMENT)  # fmt: skip
+    assert r.c.upload_mission(LEG, speed=0.0) is Result.INVALID_ARGUMENT
+    assert r.c.upload_mission(LEG, speed=math.nan) is Result.INVALID_ARGUMENT
+    assert r.c.mission_count == 0  # nothing stored by a refusal
+    assert r.c.start_uploaded() is Result.INVALID_ARGUMENT  # no mission
+    assert r.c.upload_mission([]) is Result.ALREADY_IN_MODE  # nothing to clear
+    assert r.c.upload_mission(LEG) is Result.ACCEPTED
+    assert r.c.upload_mission([]) is Result.ACCEPTED and r.c.mission_count == 0
+    assert r.c.abort() is Result.ACCEPTED
+    assert r.c.upload_mission(LEG) is Result.BUSY
+
+
 # -- the square mission ------------------------------------------------------------------------
 
 SQUARE = [(0, 0, -2), (10, 0, -2), (10, 10, -2), (10, 10, -4), (0, 10, -4), (0, 0, -4)]
@@ -1210,6 +1281,25 @@ class CommanderMachine(RuleBasedStateMachine):
     @rule(name=st.sampled_from(["square", "x"]))
     def mission(self, name):
         self.r.c.start_mission(name)
+
+    @rule(
+        wps=st.lists(st.tuples(st.floats(-150, 150), st.floats(-150, 150), st.floats(-40, 5)),
+                     max_size=UPLOAD_MAX_WAYPOINTS + 1),
+        land=st.booleans(),
+    )  # fmt: skip
+    def upload(self, wps, land):
+        c = self.r.c
+        before = (c.mode, c.setpoint.as_tuple())
+        c.upload_mission(wps, land=land)
+        assert (c.mode, c.setpoint.as_tuple()) == before  # stored, not flown
+        assert 0 <= c.mission_progress <= c.mission_count <= UPLOAD_MAX_WAYPOINTS
+
+    @rule(first=st.integers(0, UPLOAD_MAX_WAYPOINTS) | st.just(MISSION_RESUME))
+    def start_uploaded(self, first):
+        c = self.r.c
+        res = c.start_uploaded(first)
+        if res is Result.ACCEPTED:
+            assert c.mode is Mode.MISSION
 
     @rule(
         n=st.integers(1, 200),

@@ -493,6 +493,7 @@ class RecordingCommander:
         self.detail = 0
         self.mode = Mode.HOLD
         self.faults = 0
+        self.mission_progress = self.mission_count = 0
 
     def __getattr__(self, name):
         def call(*args):
@@ -527,6 +528,12 @@ def test_fleet_arguments_become_the_commanders_si_arguments():
         Command.land(),
         Command.abort(),
         Command.ping(),
+        Command.mission_upload(
+            [(1000, -2000, -3000), (1, 0, -1500)], speed_mm_s=1250, end=fleet.MISSION_END_LAND
+        ),
+        Command.mission_upload([]),
+        Command.mission_start(),
+        Command.mission_start(2),
     ):
         radio.inbox.append(RadioFrame(GS_MAC, gs.packet(cmd), -50))
     ep.update(1000, fw)
@@ -540,13 +547,20 @@ def test_fleet_arguments_become_the_commanders_si_arguments():
         ("disarm",),
         ("land",),
         ("abort",),
+        ("upload_mission", [(1.0, -2.0, -3.0), (0.001, 0.0, -1.5)], 1.25, True),
+        ("upload_mission", [], None, False),
+        ("start_uploaded", fleet.MISSION_RESUME),
+        ("start_uploaded", 2),
     ]
     assert [c[0] for c in c.calls] == [e[0] for e in expect]
     for got, want in zip(c.calls, expect, strict=True):
         assert len(got) == len(want)
         for g, w in zip(got[1:], want[1:], strict=True):
+            if isinstance(w, list):
+                assert [tuple(x) for x in g] == [pytest.approx(x, rel=1e-12) for x in w]
+                continue
             assert g is w is None or g == pytest.approx(w, rel=1e-12), (got, want)
-    assert [a.result for a in gs.acks.values()] == [fleet.ACCEPTED] * 9
+    assert [a.result for a in gs.acks.values()] == [fleet.ACCEPTED] * 13
 
 
 def test_commands_that_need_a_fresh_echo_are_refused_stale_and_a_retry_works():
@@ -675,6 +689,18 @@ def shared_rig() -> Rig:
 
 COMMAND_ARGS = {
     fleet.TAKEOFF: st.fixed_dictionaries({"altitude_mm": st.integers(1, 2**31 - 1)}),
+    fleet.MISSION_UPLOAD: st.fixed_dictionaries(
+        {
+            "waypoints": st.lists(
+                st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 3), max_size=fleet.MISSION_MAX_ITEMS
+            ),
+            "speed_mm_s": st.integers(0, 65535),
+            "end": st.sampled_from((fleet.MISSION_END_HOLD, fleet.MISSION_END_LAND)),
+        }
+    ),
+    fleet.MISSION_START: st.fixed_dictionaries(
+        {"first_item": st.integers(0, 15) | st.just(fleet.MISSION_RESUME)}
+    ),
     fleet.GOTO: st.fixed_dictionaries(
         {
             "north_mm": st.integers(-(2**31), 2**31 - 1),
@@ -751,6 +777,27 @@ def test_telemetry_and_heartbeat_fields():
     assert (h.fw_major, h.fw_minor, h.fw_patch) == rd.FIRMWARE_VERSION
     assert (h.home_lat_e7, h.home_lon_e7, h.home_alt_mm) == (fleet.HOME_UNKNOWN,) * 3
     assert (h.link_rssi_dbm, h.link_quality, h.mode) == (-61, 100, 0)
+    assert (p.mission_item, p.mission_count) == (0, 0)  # no mission uploaded
+
+
+def test_an_uploaded_mission_is_flown_and_its_progress_is_in_the_telemetry():
+    rig = Rig()
+    legs = [(0, 0, -1500), (0, 0, -2000)]  # the rig's plant moves vertically only
+    rig.run(300)
+    assert rig.command(Command.mission_upload(legs)).result == fleet.ACCEPTED
+    assert rig.command(Command.mission_upload(legs)).result == fleet.ALREADY_IN_MODE
+    assert rig.command(Command.mission_start()).result == fleet.NOT_ARMED
+    rig.fly_to_hold()
+    assert rig.command(Command.mission_start(0)).result == fleet.ACCEPTED
+    assert rig.mode is Mode.MISSION
+    rig.run(60_000, until=lambda r: r.mode is Mode.HOLD)
+    assert rig.mode is Mode.HOLD
+    rig.run(200)  # the next telemetry
+    seen = [(p.mode, p.mission_item, p.mission_count) for _, p in
+            ((t, x.payload) for t, x in rig.gs.telemetry)]  # fmt: skip
+    progress = [item for mode, item, count in seen if mode == Mode.MISSION and count == 2]
+    assert progress[0] == 0 and sorted(set(progress)) == [0, 1]
+    assert seen[-1] == (Mode.HOLD, 2, 2)  # finished
 
 
 def _round_half_up(x: float) -> int:

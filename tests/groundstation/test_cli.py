@@ -136,6 +136,33 @@ def test_send_ping_json_and_a_drone_that_never_answers(
     assert "no answer from drone 7" in one_line(err)
 
 
+def test_send_mission_and_start_carry_the_waypoints_in_millimetres(
+    tmp_path, key_file, capsys, fake_drone, fake_relay
+):
+    key = load_key(key_file)
+    drone = fake_drone(1, key)
+    with fake_relay([drone]) as relay:
+        base = ["--drone", "1", "--port", relay.url, "--key", str(key_file),
+                "--log", str(tmp_path / "l.jsonl")]  # fmt: skip
+        mission = ["send", "mission", "--wp", "5,0,-2", "--wp=-1.5,2.25,-3", "--speed", "1.5",
+                   "--land", *base]  # fmt: skip
+        assert cli.main(mission) == 0
+        assert cli.main(["send", "start", "--from", "2", *base]) == 0
+        assert cli.main(["send", "start", *base]) == 0
+        assert cli.main(["send", "mission", *base]) == 0  # no --wp: clears
+    out, _ = capsys.readouterr()
+    assert out.count("drone 1: ACCEPTED") == 4
+    upload, start_2, resume, clear = drone.executed
+    assert upload == fp.Command.mission_upload(
+        [(5000, 0, -2000), (-1500, 2250, -3000)], 1500, fp.MISSION_END_LAND
+    )
+    assert (start_2.first_item, resume.first_item) == (1, fp.MISSION_RESUME)
+    assert clear == fp.Command.mission_upload([])
+    with pytest.raises(SystemExit):
+        cli.main(["send", "mission", "--wp", "1,2", *base])
+    assert "expected N,E,D in metres" in capsys.readouterr().err
+
+
 def test_consecutive_runs_take_new_epochs_and_drones_accept_them(
     tmp_path, key_file, capsys, fake_drone, fake_relay
 ):

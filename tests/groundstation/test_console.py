@@ -41,8 +41,9 @@ def three_drones(fake_drone, key: fp.FleetKey) -> list:
     return drones
 
 
-async def until(pilot, predicate, timeout: float = 3.0) -> bool:
-    """Let the app run (its timers step the ground station) until ``predicate()``."""
+async def until(pilot, predicate, timeout: float = 20.0) -> bool:
+    """Let the app run (its timers step the ground station) until ``predicate()``; the
+    timeout is patience for a busy machine, not a measure of speed."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
@@ -221,7 +222,7 @@ def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_dr
                     "goto 1 ten 0 -2": "goto: bad number 'ten' for N (metres north)",
                     "takeoff 2 --alt=-1": "takeoff: --alt must be above 0 m",
                     "land": "land: which drones?",
-                    "mission 1 square": "mission: not supported by the fleet protocol",
+                    "mission 1 square": "mission: bad waypoint 'square'",
                 }
                 for text in bad:
                     await enter_line(pilot, app, text)
@@ -230,7 +231,7 @@ def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_dr
                 for message, start in zip(got, bad.values(), strict=True):
                     assert message.startswith(start), message
                 assert all("\n" not in m and "Traceback" not in m for m in got)
-                assert "not supported by the fleet protocol" in pane_text(app)
+                assert "give N,E,D in metres" in pane_text(app)
 
                 # status: one line per drone in the pane
                 await enter_line(pilot, app, "status")
@@ -241,11 +242,15 @@ def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_dr
 
                 # drone 3 stops sending: the table shows it stale, the others not
                 relay.drones = drones[:2]
-                assert await until(pilot, lambda: "STALE" in app.table_text()[3]["heard"], 3.0)
+                assert await until(pilot, lambda: "STALE" in app.table_text()[3]["heard"])
                 table = app.table_text()
                 assert "STALE" not in table[1]["heard"] and "STALE" not in table[2]["heard"]
                 assert table[3]["mode"] == "DISARMED"  # its last known state stays
-                assert any("drone 3 not heard for" in t for _, t in app.messages)
+                # the silence event comes from the fleet's step timer, the table from the
+                # refresh timer: either may be first
+                assert await until(
+                    pilot, lambda: any("drone 3 not heard for" in t for _, t in app.messages)
+                )
                 await enter_line(pilot, app, "status 3")
                 assert app.messages[-1][0] == "warning" and "(STALE)" in app.messages[-1][1]
                 relay.drones = drones
@@ -338,6 +343,14 @@ def test_parse_command():
     goto = parse_command("goto 1 1.5 -2 -3 --yaw -90 --speed=2.5")
     assert goto.fleet_command == fp.Command.goto(1500, -2000, -3000, -9000, 2500)
     assert parse_command("arm 1").fleet_command == fp.Command.arm()
+    mission = parse_command("mission 2,3 5,0,-2 5,5,-2.5 --speed 1.5 --land")
+    assert mission.drones == (2, 3)
+    assert mission.fleet_command == fp.Command.mission_upload(
+        [(5000, 0, -2000), (5000, 5000, -2500)], 1500, fp.MISSION_END_LAND
+    )
+    assert parse_command("mission 1").fleet_command == fp.Command.mission_upload([])  # clears
+    assert parse_command("start 1").fleet_command == fp.Command.mission_start()  # resume
+    assert parse_command("start 1 --from 2").fleet_command == fp.Command.mission_start(1)
     assert parse_command("disarm all").fleet_command == fp.Command.disarm()
     status = parse_command("status")
     assert status.name == "status" and status.fleet_command is None and status.drones is None
@@ -356,7 +369,17 @@ def test_parse_command():
         ("arm 0", "arm: bad drone id 0"),
         ("arm 1,,2", "arm: bad drone id ''"),
         ("clear now", "clear: unexpected argument 'now'"),
-        ("mission all square", "mission: not supported by the fleet protocol"),
+        ("mission all square", "mission: bad waypoint 'square': give N,E,D"),
+        ("mission 1 1,2", "mission: bad waypoint '1,2'"),
+        ("mission 1 1,x,-2", "mission: bad number 'x'"),
+        ("mission 1 1,0,-2 --speed", "mission: --speed needs a value"),
+        ("mission 1 1,0,-2 --speed 0", "mission: the speed must be above 0"),
+        ("mission 1 1,0,-2 --yaw 3", "mission: unknown option '--yaw'"),
+        ("mission --land", "mission: which drones?"),
+        ("mission 1 " + "0,0,-2 " * 17, "mission: at most 16 waypoints, got 17"),
+        ("start 1 --from 0", "start: --from must be 1..16, got 0"),
+        ("start 1 --from 1.5", "start: --from must be 1..16, got 1.5"),
+        ("start", "start: which drones?"),
     ]:
         with pytest.raises(CommandError) as info:
             parse_command(line)
@@ -423,6 +446,24 @@ def test_the_table_shows_positions_in_the_fleets_frame_where_homes_are_known():
     assert ConsoleApp._cells(row)["position"] == "1.50 / -0.25 / -2.00"
 
 
+def test_the_table_shows_a_missions_progress_and_both_widths_of_each_cell():
+    row = {
+        "id": 2, "mode": "MISSION", "position_ned_m": [1.5, -0.25, -2.0], "altitude_m": 2.0,
+        "battery_v": 7.6, "battery_percent": 41, "gnss_fix": 3, "satellites": 9,
+        "link_quality": 100, "drone_link_quality": 90, "health": [], "last_heard_s": 0.1,
+        "mission": [1, 3],
+    }  # fmt: skip
+    full, compact = ConsoleApp._cells(row), ConsoleApp._cells(row, compact=True)
+    assert full["mode"] == compact["mode"] == "MISSION 2/3"  # flying to the second of three
+    assert (full["battery"], compact["battery"]) == ("7.60 V 41%", "41%")
+    assert (full["gnss"], compact["gnss"]) == ("3D 9 sats", "3D 9")
+    assert (full["link"], compact["link"]) == ("100% / 90%", "100/90%")
+    assert (full["position"], compact["position"]) == ("1.50 / -0.25 / -2.00", "1.5/-0.2/-2.0")
+    assert (full["heard"], compact["heard"]) == ("0.1 s", "0.1s")
+    row["mode"], row["mission"] = "HOLD", [3, 3]  # finished: the mode says it
+    assert ConsoleApp._cells(row)["mode"] == "HOLD"
+
+
 def test_the_console_is_a_client_of_a_running_service(
     tmp_path, key_file, fake_drone, fake_relay, running_service
 ):
@@ -442,11 +483,10 @@ def test_the_console_is_a_client_of_a_running_service(
 
         async def scenario() -> None:
             async with app.run_test(size=SIZE) as pilot:
-                assert await until(pilot, lambda: len(app.table_text()) == 3, 10.0)
-                await pilot.pause(0.3)
-                table = app.table_text()
-                assert [table[d]["mode"] for d in (1, 2, 3)] == ["ARMED", "HOLD", "DISARMED"]
-                assert table[1]["battery"] == "11.00 V 80%"
+                modes = ["ARMED", "HOLD", "DISARMED"]
+                assert await until(pilot, lambda: len(app.table_text()) == 3 and [
+                    app.table_text()[d]["mode"] for d in (1, 2, 3)] == modes)  # fmt: skip
+                assert app.table_text()[1]["battery"] == "11.00 V 80%"
                 hint = next(t for level, t in app.messages if level == "hint")
                 assert hint.startswith(f"a client of the corequad-gs service at {svc.text}")
                 await enter_line(pilot, app, "takeoff all --alt 3")

@@ -27,6 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from groundstation import gateway as gw
+from groundstation import geodesy
 from groundstation.fleet import ACKED, NO_ANSWER, SUPERSEDED, DroneResult, DroneState, Fleet
 from groundstation.link import GroundStation, RelayLink
 from groundstation.log import FleetLog, read_log
@@ -355,23 +356,23 @@ def running(drones, tmp_path, *, rate_hz=10.0, command_timeout=1.0, silent_after
 
 def _ecef(lat_deg, lon_deg, h):
     phi, lam = math.radians(lat_deg), math.radians(lon_deg)
-    n = gw.WGS84_A / math.sqrt(1 - gw.WGS84_E2 * math.sin(phi) ** 2)
+    n = geodesy.WGS84_A / math.sqrt(1 - geodesy.WGS84_E2 * math.sin(phi) ** 2)
     return (
         (n + h) * math.cos(phi) * math.cos(lam),
         (n + h) * math.cos(phi) * math.sin(lam),
-        (n * (1 - gw.WGS84_E2) + h) * math.sin(phi),
+        (n * (1 - geodesy.WGS84_E2) + h) * math.sin(phi),
     )
 
 
 def _geodetic(x, y, z):
     lam = math.atan2(y, x)
     p = math.hypot(x, y)
-    phi = math.atan2(z, p * (1 - gw.WGS84_E2))
+    phi = math.atan2(z, p * (1 - geodesy.WGS84_E2))
     h = 0.0
     for _ in range(20):
-        n = gw.WGS84_A / math.sqrt(1 - gw.WGS84_E2 * math.sin(phi) ** 2)
+        n = geodesy.WGS84_A / math.sqrt(1 - geodesy.WGS84_E2 * math.sin(phi) ** 2)
         h = p / math.cos(phi) - n
-        phi = math.atan2(z, p * (1 - gw.WGS84_E2 * n / (n + h)))
+        phi = math.atan2(z, p * (1 - geodesy.WGS84_E2 * n / (n + h)))
     return math.degrees(phi), math.degrees(lam), h
 
 
@@ -1118,11 +1119,13 @@ def test_geodetic_gotos_as_arducopter_takes_them(tmp_path):
         )  # fmt: skip
         client.wait_for(lambda ms: len(drones[0].executed) == 2, PATIENCE_S)
         assert drones[0].executed[-1].params["down_mm"] == pytest.approx(-6000, abs=2)
-        # a mission upload is not a guided waypoint: refused, nothing flown
+        # a mission item nobody asked for (current 0) is not a guided waypoint: ignored, as
+        # ArduPilot does; the download after it (handled in order) shows nothing stored
         mark = len(client.messages)
         client.conn.mav.mission_item_int_send(
             2, 1, 0, rel, mavlink2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, 0, 0, 10.0
         )
-        got = client.wait_for(lambda ms: of(ms, "MISSION_ACK", 2), PATIENCE_S, since=mark)
-        assert of(got, "MISSION_ACK", 2)[0].type == mavlink2.MAV_MISSION_UNSUPPORTED
+        client.conn.mav.mission_request_list_send(2, 1)
+        got = client.wait_for(lambda ms: of(ms, "MISSION_COUNT", 2), PATIENCE_S, since=mark)
+        assert of(got, "MISSION_COUNT", 2)[0].count == 0 and not of(got, "MISSION_ACK", 2)
         assert len(drones[1].executed) == 1

@@ -355,3 +355,18 @@ def test_packets_raw_commands_and_client_log_lines(
         conn.close()
     line = next(r for r in read_log(log_path) if r["event"] == "gateway_start")
     assert line["client"].startswith("client ") and line["mavlink"] == ["udpout:127.0.0.1:1"]
+
+
+def test_a_clients_raw_mission_upload_carries_its_waypoints_through_json():
+    """The remote ground station (the gateway as a client) sends fleet commands as JSON: a
+    MISSION_UPLOAD's waypoints survive the trip, anything but integer triples is refused."""
+    from groundstation import remote, service
+
+    upload = fp.Command.mission_upload([(5000, 0, -2000), (-1, 2, -3)], 1500,
+                                       fp.MISSION_END_LAND)  # fmt: skip
+    raw = json.loads(json.dumps({"command": upload.command, "params": remote._json_params(upload)}))
+    assert service._fleet_command(raw) == upload
+    for bad in ([[1.5, 0, -2]], [["1", 0, -2]], "x", [[True, 0, 0]]):
+        with pytest.raises(ValueError, match="params must map names to integers"):
+            params = {"speed_mm_s": 0, "end": 0, "waypoints": bad}
+            service._fleet_command({"command": fp.MISSION_UPLOAD, "params": params})

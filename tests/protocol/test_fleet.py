@@ -107,7 +107,7 @@ def test_hand_built_takeoff_packet():
     echo = 2 << 32 | 100
     body = (
         b"CQ"  # magic
-        + bytes([2, 0x01])  # version 2, type COMMAND
+        + bytes([3, 0x01])  # version 3, type COMMAND
         + independent_fleet_id(KEY_BYTES).to_bytes(4, "little")
         + bytes([0, 3])  # src = ground station, dst = drone 3
         + bytes([0x09, 0, 0, 0, 0x07, 0, 0, 0])  # seq: counter 9, epoch 7 (little-endian u64)
@@ -133,14 +133,53 @@ def test_hand_built_takeoff_packet():
 def test_hand_built_telemetry_payload_layout():
     t = telemetry()
     expected = struct.pack(
-        "<4BH6i3hIbBHI",
+        "<4BH6i3hIbBHI2B",
         3, 3, 14, 76, 7650,
         12_345, -6_789, -2_000, 250, -100, 5,
         -150, 320, 9_000,
         0, -61, 97, 120, 81_000,
+        0, 0,  # no mission uploaded
     )  # fmt: skip
     assert t.to_bytes() == expected
-    assert len(expected) == 48
+    assert len(expected) == 50
+    flying = telemetry(mission_item=2, mission_count=5)
+    assert flying.to_bytes()[48:] == bytes([2, 5])
+    with pytest.raises(ValueError, match="mission_count"):
+        telemetry(mission_count=fleet.MISSION_MAX_ITEMS + 1)
+
+
+def test_hand_built_mission_commands():
+    """MISSION_UPLOAD written out from docs/fleet-protocol.md §4.2: speed, end, count, then
+    count × (north, east, down) i32."""
+    upload = Command.mission_upload([(10_000, 0, -2_000), (10_000, 5_000, -3_000)],
+                                    speed_mm_s=1_500, end=fleet.MISSION_END_LAND)  # fmt: skip
+    expected = (
+        bytes([8]) + bytes(8)  # MISSION_UPLOAD, original_seq 0
+        + bytes([0xDC, 0x05, 1, 2])  # speed 1500 mm/s (u16 LE), end LAND, count 2
+        + struct.pack("<3i", 10_000, 0, -2_000)
+        + struct.pack("<3i", 10_000, 5_000, -3_000)
+    )  # fmt: skip
+    assert upload.to_bytes() == expected
+    back = Command.from_bytes(expected)
+    assert back == upload
+    assert back.waypoints == ((10_000, 0, -2_000), (10_000, 5_000, -3_000))
+    assert (back.speed_mm_s, back.end) == (1_500, fleet.MISSION_END_LAND)
+    assert Command.mission_upload([]).to_bytes() == bytes([8]) + bytes(8) + bytes(4)  # clears
+    assert Command.mission_start().to_bytes() == bytes([9]) + bytes(8) + b"\xff"  # resume
+    assert Command.mission_start(3).to_bytes() == bytes([9]) + bytes(8) + b"\x03"
+    with pytest.raises(fleet.FleetFormatError, match="takes 28 argument bytes, got 16"):
+        Command.from_bytes(expected[:-12])  # count 2, one waypoint
+    with pytest.raises(fleet.FleetFormatError, match="takes 28 argument bytes, got 40"):
+        Command.from_bytes(expected + bytes(12))  # a waypoint more than count says
+    too_many = bytes([8]) + bytes(8) + bytes([0, 0, 0, 17]) + bytes(17 * 12)
+    with pytest.raises(fleet.FleetFormatError, match="at most 16, got 17"):
+        Command.from_bytes(too_many)
+    with pytest.raises(ValueError, match="at most 16"):
+        Command.mission_upload([(0, 0, -1000)] * 17)
+    with pytest.raises(ValueError, match="first_item"):
+        Command.mission_start(16)
+    with pytest.raises(ValueError, match=r"waypoints\[1\]"):
+        Command.mission_upload([(0, 0, -1000), (0, 0)])
 
 
 def test_hand_built_ack_heartbeat_goto_payloads():
@@ -174,11 +213,15 @@ def test_largest_packet_fits_espnow_with_margin():
             encode_packet(KEY, Ack(command_seq=make_seq(1, 1), command=1, result=0, detail=0),
                           src=1, dst=0, seq=make_seq(1, 1)),
             encode_packet(KEY, heartbeat(), src=1, dst=0, seq=make_seq(1, 1)),
+            encode_packet(KEY, Command.mission_upload([(1, 2, 3)] * fleet.MISSION_MAX_ITEMS),
+                          src=0, dst=1, seq=make_seq(1, 1)),
         ],
         key=len,
     )  # fmt: skip
-    assert len(largest) == 26 + 48 + 16 == 90  # TELEMETRY
-    assert ESP_NOW_MAX_DATA_LEN - len(largest) >= 150
+    assert len(largest) == 26 + 9 + 4 + 16 * 12 + 16 == 247  # a full MISSION_UPLOAD
+    assert ESP_NOW_MAX_DATA_LEN - len(largest) == 3
+    telemetry_packet = encode_packet(KEY, telemetry(), src=1, dst=0, seq=make_seq(1, 1))
+    assert len(telemetry_packet) == 26 + 50 + 16 == 92
     assert fleet.MAX_PACKET_LEN == ESP_NOW_MAX_DATA_LEN == 250
 
 
@@ -208,6 +251,8 @@ telemetry_st = st.builds(
     link_quality=percent,
     ground_age_ms=st.integers(0, 0xFFFF),
     uptime_ms=st.integers(0, 2**32 - 1),
+    mission_item=u8,
+    mission_count=st.integers(0, fleet.MISSION_MAX_ITEMS),
 )
 heartbeat_st = st.builds(
     Heartbeat,
@@ -240,7 +285,14 @@ command_st = st.one_of(
         st.integers(-18000, 18000) | st.just(fleet.YAW_KEEP),
         st.integers(0, 0xFFFF),
     ),
-    st.builds(Command, st.integers(8, 255), st.binary(max_size=32)),  # undefined codes
+    st.builds(
+        Command.mission_upload,
+        st.lists(st.tuples(i32, i32, i32), max_size=fleet.MISSION_MAX_ITEMS),
+        st.integers(0, 0xFFFF),
+        st.sampled_from((fleet.MISSION_END_HOLD, fleet.MISSION_END_LAND)),
+    ),
+    st.builds(Command.mission_start, st.integers(0, 15) | st.just(fleet.MISSION_RESUME)),
+    st.builds(Command, st.integers(10, 255), st.binary(max_size=32)),  # undefined codes
 )
 
 
@@ -492,7 +544,7 @@ def test_random_packets_never_raise():
             data = rng.randbytes(rng.randrange(0, 301))
             if rng.random() < 0.5 and len(data) >= 8:  # reach the checks behind the header
                 data = (
-                    b"CQ\x02"
+                    b"CQ\x03"
                     + bytes([rng.randrange(1, 5)])
                     + KEY.fleet_id.to_bytes(4, "little")
                     + data[8:]
