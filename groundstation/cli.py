@@ -40,6 +40,7 @@ from groundstation.fleet import (
     LINK_LOSS_LAND_S,
     LINK_TIMEOUT_S,
     CommandHandle,
+    mode_label,
 )
 from groundstation.service import FleetService, format_address, state_snapshot
 from groundstation.service import ServiceError as ServeError
@@ -716,6 +717,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             "n": pos[0],
             "e": pos[1],
             "d": pos[2],
+            "mode": mode_label(row),
             "home": None if offset is None else f"{offset[0]:.2f}/{offset[1]:.2f}",
             "fix": None if fix is None else fleet.GNSS_FIX_NAMES.get(fix, str(fix)),
             "health": health + (" (silent)" if row.get("silent") else ""),

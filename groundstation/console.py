@@ -48,10 +48,10 @@ from groundstation.fleet import (
     DEFAULT_TIMEOUT_S,
     LINK_LOSS_LAND_S,
     LINK_TIMEOUT_S,
-    MODE_DISARMED,
     SILENT_AFTER_S,
     CommandHandle,
     FleetEvent,
+    mode_label,
 )
 from groundstation.link import (
     GroundStation,
@@ -69,6 +69,7 @@ from groundstation.session import (
     served_ground_station,
     start_service,
 )
+from groundstation.takeoff import ArmFirst
 from protocol import fleet as fp
 
 __all__ = [
@@ -556,8 +557,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
         self._quit_asked: float | None = None  # when quit was asked with drones in the air
         self._problems: list[str] = []  # what is wrong with the link (groundstation.diagnosis)
         self._problems_said: set[str] = set()
-        # take-offs waiting for their drones to arm: (ARM handle, TAKEOFF, already armed)
-        self._after_arm: list[tuple[CommandHandle, fp.Command, list[int]]] = []
+        self._after_arm: list[ArmFirst] = []  # take-offs waiting for their drones to arm
         self._table_rows: set[int] = set()
         self._compact: bool | None = None  # the table's layout, chosen by the width
         self._console_timers: list[Timer] = []
@@ -640,15 +640,13 @@ class ConsoleApp(App[int], inherit_bindings=False):
 
     def _take_off_armed(self) -> None:
         waiting = []
-        for arm, cmd, ready in self._after_arm:
-            if not arm.done:
-                waiting.append((arm, cmd, ready))
-                continue
-            go = sorted(set(ready) | {d for d, r in arm.results.items() if r.ok})
-            if go:
-                self._tracked.append(self.gs.command(cmd, go, timeout=self.command_timeout))
+        for takeoff in self._after_arm:
+            if not takeoff.step():
+                waiting.append(takeoff)
+            elif takeoff.handle is not None:
+                self._tracked.append(takeoff.handle)
             else:
-                self.say(f"{cmd.command_name} not sent: no drone armed", "warning")
+                self.say(f"{takeoff.cmd.command_name} not sent: no drone armed", "warning")
         self._after_arm = waiting
 
     def _on_event(self, event: FleetEvent | LinkEvent) -> None:
@@ -768,17 +766,15 @@ class ConsoleApp(App[int], inherit_bindings=False):
         if cmd.command == fp.TAKEOFF:
             # as QGroundControl's take-off: a disarmed drone is armed first (the fleet
             # protocol itself refuses TAKEOFF with NOT_ARMED)
-            targets = fleet.known() if isinstance(drones, str) else list(drones)
-            disarmed = [
-                d for d in targets if d in fleet.drones and fleet.drones[d].mode == MODE_DISARMED
-            ]
-            if disarmed:
-                self.say(f"arming {_ids(disarmed)} first", "hint")
-                arm = self.gs.command(fp.Command.arm(), disarmed, timeout=self.command_timeout)
-                self._tracked.append(arm)
-                ready = [d for d in targets if d not in disarmed]
-                self._after_arm.append((arm, cmd, ready))
-                return arm
+            takeoff = ArmFirst(self.gs, cmd, drones, self.command_timeout)
+            if takeoff.arm is not None:
+                self.say(f"arming {_ids(takeoff.disarmed)} first", "hint")
+                self._tracked.append(takeoff.arm)
+                self._after_arm.append(takeoff)
+                return takeoff.arm
+            assert takeoff.handle is not None
+            self._tracked.append(takeoff.handle)
+            return takeoff.handle
         handle = self.gs.command(cmd, drones, timeout=self.command_timeout)
         self._tracked.append(handle)
         return handle
@@ -885,11 +881,7 @@ class ConsoleApp(App[int], inherit_bindings=False):
                 f"% / {row['drone_link_quality']}%")  # fmt: skip
         else:
             link += "%"
-        mode = row["mode"] or "-"
-        mission = row.get("mission")
-        if mode == "MISSION" and mission is not None:
-            item, count = mission  # flying to waypoint item + 1 of count
-            mode += f" {min(item + 1, count)}/{count}"
+        mode = mode_label(row) or "-"
         if pos is None:
             position = "-"
         elif compact:

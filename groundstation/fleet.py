@@ -81,6 +81,7 @@ __all__ = [
     "choose_epoch",
     "describe_detail",
     "home_offset_ned",
+    "mode_label",
     "read_epoch_state",
     "reserve_epoch",
     "result_name",
@@ -479,6 +480,16 @@ class DroneState:
 
     def __repr__(self) -> str:
         return f"DroneState(id={self.id}, mode={self.mode_name}, packets={self.packets})"
+
+
+def mode_label(row: dict[str, Any]) -> str | None:
+    """A table row's mode as the tables show it: with a mission's progress in MISSION
+    ("MISSION 2/3": flying to the second waypoint of three)."""
+    mode, mission = row.get("mode"), row.get("mission")
+    if mode == "MISSION" and mission is not None:
+        item, count = mission
+        return f"{mode} {min(item + 1, count)}/{count}"
+    return mode
 
 
 def _listed(value: tuple[float, ...] | None) -> list[float] | None:

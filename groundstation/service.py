@@ -54,13 +54,14 @@ import select
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from groundstation import commands
 from groundstation.diagnosis import problems
-from groundstation.fleet import BROADCAST_TO_ALL, MODE_DISARMED, CommandHandle, FleetEvent
+from groundstation.fleet import BROADCAST_TO_ALL, CommandHandle, FleetEvent
 from groundstation.link import GroundStation, LinkEvent
+from groundstation.takeoff import ArmFirst
 from protocol import fleet as fp
 
 __all__ = [
@@ -165,10 +166,12 @@ class _Pending:
     timeout: float | None
     arm_first: bool = False  # takeoff: arm the disarmed drones first
     listen_until: float = 0.0  # "all" with no drone known: hear the fleet until then
-    arm_handle: CommandHandle | None = None
+    arming: ArmFirst | None = None  # arm_first, once started
     handle: CommandHandle | None = None
-    ready: list[int] = field(default_factory=list)  # armed already: take-off after the ARM
-    arm_failed: list[dict[str, Any]] = field(default_factory=list)  # ARM results not ok
+
+    @property
+    def arm_handle(self) -> CommandHandle | None:
+        return None if self.arming is None else self.arming.arm
 
 
 class _Client:
@@ -568,15 +571,11 @@ class FleetService:
         return _started(pending)
 
     def _start(self, pending: _Pending) -> None:
-        gs = self.gs
         if pending.arm_first:
-            targets = gs.fleet.known() if pending.drones == "all" else pending.drones
-            disarmed = [d for d in targets if _disarmed(gs, d)]
-            if disarmed:
-                pending.ready = [d for d in targets if d not in disarmed]
-                pending.arm_handle = gs.command(fp.Command.arm(), disarmed, timeout=pending.timeout)
-                return
-        pending.handle = gs.command(pending.cmd, pending.drones, timeout=pending.timeout)
+            pending.arming = ArmFirst(self.gs, pending.cmd, pending.drones, pending.timeout)
+            pending.handle = pending.arming.handle
+            return
+        pending.handle = self.gs.command(pending.cmd, pending.drones, timeout=pending.timeout)
 
     def _advance(self, client: _Client, now: float) -> None:
         for pending in list(client.pending):
@@ -601,26 +600,20 @@ class FleetService:
                     client, {"type": "progress", "id": pending.request_id, **_started(pending)}
                 )
                 continue
-            if pending.handle is None:  # arming first
-                arm = pending.arm_handle
-                assert arm is not None
-                if not arm.done:
+            arming = pending.arming
+            if pending.handle is None and arming is not None:  # arming first
+                if not arming.step():
                     continue
-                armed = [d for d, r in arm.results.items() if r.ok]
-                pending.arm_failed = [
-                    {**r.as_dict(), "stage": "arm"} for r in arm.results.values() if not r.ok
-                ]
-                go = sorted(set(pending.ready) | set(armed))
-                if go:
-                    pending.handle = self.gs.command(pending.cmd, go, timeout=pending.timeout)
+                pending.handle = arming.handle
+                if pending.handle is not None:
                     self._send(
                         client,
                         {
                             "type": "progress",
                             "id": pending.request_id,
                             "handle": pending.handle.id,
-                            "armed": armed,
-                            "targets": go,
+                            "armed": arming.armed,
+                            "targets": pending.handle.targets,
                         },
                     )
                     continue
@@ -629,7 +622,9 @@ class FleetService:
                 continue
             client.pending.remove(pending)
             result = handle.as_dict() if handle is not None else {"command": pending.name}
-            results = list(result.get("results", [])) + pending.arm_failed
+            arm_failed = [] if arming is None else arming.arm_failed
+            results = list(result.get("results", []))
+            results += [{**r.as_dict(), "stage": "arm"} for r in arm_failed]
             result["results"] = sorted(results, key=lambda r: r["drone"])
             ok = bool(results) and all(r["ok"] for r in results)
             self._send(
@@ -668,11 +663,6 @@ def _fleet_command(raw: Any) -> fp.Command:
     if isinstance(code, bool) or not isinstance(code, int):
         raise ValueError(f"fleet_command: command must be a code, got {code!r}")
     return fp.Command(code, **params)
-
-
-def _disarmed(gs: GroundStation, drone: int) -> bool:
-    state = gs.fleet.drones.get(drone)
-    return state is not None and state.mode == MODE_DISARMED
 
 
 def _parse_drones(value: Any) -> Any:

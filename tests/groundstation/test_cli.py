@@ -461,3 +461,10 @@ def test_the_table_says_a_failsafe_goes_on_after_its_cause_cleared():
     lines = cli.format_table([row, {**row, "id": 5, "health": ["GROUND_LINK_LOST"]}])
     assert lines.splitlines()[1].endswith("FAILSAFE, cause cleared: command it")
     assert lines.splitlines()[2].endswith("GROUND_LINK_LOST")
+
+
+def test_the_table_shows_a_missions_progress():
+    row = {"id": 2, "mode": "MISSION", "health": [], "mission": [0, 3]}
+    flying, done = cli.format_table([row, {**row, "id": 3, "mode": "HOLD", "mission": [3, 3]}]
+                                    ).splitlines()[1:]  # fmt: skip
+    assert flying.split()[:3] == ["2", "MISSION", "1/3"] and done.split()[:2] == ["3", "HOLD"]
