@@ -116,17 +116,23 @@ class Pid:
         """
         e = setpoint - measurement
         p = (self.kp * e + _ROUND16) >> 16
-        if rate is not None:
-            d_raw = (self.kd * (setpoint_rate - rate) + _ROUND16) >> 16
-        elif self.prev is None:
-            d_raw = 0
+        if rate is None and self.kd_dt == 0 and self.d == 0:
+            # no derivative gain (the attitude loops' tables): d_raw is 0, so the filtered D
+            # term stays 0 (the general path below computes the same)
+            self.prev = measurement
+            d = 0
         else:
-            d_raw = (self.kd_dt * (self.prev - measurement) + _ROUND16) >> 16
-        self.prev = measurement
-        d = self.d
-        d += (self.d_alpha * (d_raw - d) + _ROUND16) >> 16
-        d = _INT32_MAX if d > _INT32_MAX else _INT32_MIN if d < _INT32_MIN else d
-        self.d = d
+            if rate is not None:
+                d_raw = (self.kd * (setpoint_rate - rate) + _ROUND16) >> 16
+            elif self.prev is None:
+                d_raw = 0
+            else:
+                d_raw = (self.kd_dt * (self.prev - measurement) + _ROUND16) >> 16
+            self.prev = measurement
+            d = self.d
+            d += (self.d_alpha * (d_raw - d) + _ROUND16) >> 16
+            d = _INT32_MAX if d > _INT32_MAX else _INT32_MIN if d < _INT32_MIN else d
+            self.d = d
         step = (self.ki_dt * e + _ROUND16) >> 16
         integ = self.integ + step
         lim = self.integ_limit

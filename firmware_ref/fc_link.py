@@ -323,6 +323,14 @@ class MspFcLink:
             for frame in self._parser.feed(data):
                 self._on_frame(now_us, frame, sensors)
         timeout = self._timeout_us
+        for sent in self._outstanding.values():  # every tick: no copy unless one timed out
+            if now_us - sent > timeout:
+                self._expire(now_us)
+                break
+
+    def _expire(self, now_us: int) -> None:
+        """Forget the requests that timed out."""
+        timeout = self._timeout_us
         for cmd, sent in list(self._outstanding.items()):
             if now_us - sent > timeout:
                 del self._outstanding[cmd]

@@ -41,7 +41,7 @@ def _span(a: int, b: int, c: int, d: int) -> tuple[int, int]:
 def mix(throttle: int, d_roll: int, d_pitch: int, d_yaw: int) -> tuple[int, int, int, int]:
     """Motor PWM ratios (m1, m2, m3, m4), Q16 in [0, 1], from a Q16 collective throttle and
     differential roll, pitch and yaw commands (appendix E), saturating as the module says."""
-    t = 0 if throttle < 0 else min(throttle, ONE)
+    t = 0 if throttle < 0 else ONE if throttle > ONE else throttle
     if -_FAST <= d_roll <= _FAST and -_FAST <= d_pitch <= _FAST and -_FAST <= d_yaw <= _FAST:
         # No sum can saturate int32 here, so the motors are plain sums; when all four are in
         # [0, 1] nothing gives way and this is the whole mix (the common case in flight).

@@ -618,6 +618,28 @@ def _read(kind: str, data: bytes, pos: int) -> tuple[Any, int]:
     raise AssertionError(kind)
 
 
+def _write_plain(kind: str, value: Any, out: bytearray) -> bool:
+    """:func:`_write` for an int or int vector field whose values are plain ints in range,
+    without the field's name (formatting it costs more than the write); False, having
+    written nothing, for anything else (then :func:`_write` writes it or says why not)."""
+    ints = _INTS.get(kind)
+    if ints is not None:
+        if type(value) is int and ints[1] <= value <= ints[2]:
+            out += ints[0].pack(value)
+            return True
+        return False
+    vector = _VECTORS.get(kind)
+    if vector is None or type(value) not in (list, tuple) or len(value) != vector[1]:
+        return False
+    st, lo, hi = _INTS[vector[0]]
+    for v in value:
+        if type(v) is not int or not lo <= v <= hi:
+            return False
+    for v in value:
+        out += st.pack(v)
+    return True
+
+
 def _write(kind: str, what: str, value: Any, out: bytearray) -> None:
     """Append field ``what`` of ``kind``; ValueError naming it when ``value`` does not fit."""
     if kind in _INTS:
@@ -722,7 +744,9 @@ class _Fields(_Codec):
         for field, kind in self.required:
             if field not in fields:
                 raise ValueError(f"{self.name} needs field {field!r}")
-            _write(kind, f"{self.name} {field}", fields[field], out)
+            value = fields[field]
+            if not _write_plain(kind, value, out):
+                _write(kind, f"{self.name} {field}", value, out)
         missing = None
         for group in self.optional:
             present = [f for f, _ in group if f in fields]
@@ -733,7 +757,9 @@ class _Fields(_Codec):
                 lack = missing or next(f for f, _ in group if f not in fields)
                 raise ValueError(f"{self.name} field {present[0]!r} needs field {lack!r} too")
             for field, kind in group:
-                _write(kind, f"{self.name} {field}", fields[field], out)
+                value = fields[field]
+                if not _write_plain(kind, value, out):
+                    _write(kind, f"{self.name} {field}", value, out)
         if "trailing" in fields:
             if missing:
                 raise ValueError(f"{self.name} trailing bytes need field {missing!r} first")
@@ -791,8 +817,10 @@ class _Array(_Codec):
         why = self._check_count(len(values))
         if why:
             raise ValueError(f"{self.name} {self.field} = {list(values)!r} {why}")
+        lo, hi = self.lo, self.hi
         for i, v in enumerate(values):
-            _check_int(f"{self.name} {self.field}[{i}]", v, self.lo, self.hi)
+            if type(v) is not int or not lo <= v <= hi:  # else _check_int passes
+                _check_int(f"{self.name} {self.field}[{i}]", v, lo, hi)
         return struct.pack(f"<{len(values)}{self.struct.format[-1]}", *values)
 
 
@@ -1541,19 +1569,26 @@ class MspFramer:
                 if not self.keep_undecodable:
                     return None, end, BAD_LENGTH
                 error = str(exc)
-        frame = MspFrame(
-            direction,
-            cmd,
-            payload,
-            version,
-            flag=flag,
-            jumbo=jumbo,
-            v2_in_v1=v2_in_v1,
-            fields=fields,
-            raw=buf[pos:end],
-            decode_error=error,
-        )
+        # MspFrame(direction, cmd, payload, version, flag=flag, jumbo=jumbo,
+        # v2_in_v1=v2_in_v1, fields=fields, raw=buf[pos:end], decode_error=error) without
+        # its checks, which a parsed frame passes (cmd from the bytes, payload bytes)
+        frame = _new_frame(MspFrame)
+        frame.version = version
+        frame.jumbo = jumbo
+        frame.v2_in_v1 = v2_in_v1
+        frame.direction = direction
+        frame.flag = flag
+        frame.cmd = cmd
+        name = COMMAND_NAMES.get(cmd)
+        frame.name = name if name is not None else f"MSP_0x{cmd:04X}"
+        frame.payload = payload if type(payload) is bytes else bytes(payload)
+        frame.fields = fields
+        frame.raw = buf[pos:end]
+        frame.decode_error = error
         return frame, end, None
+
+
+_new_frame = object.__new__
 
 
 class MspParser(StreamParser):

@@ -113,6 +113,8 @@ class StreamParser:
                 raise ValueError(f"two framers share the lead byte 0x{framer.lead:02X}")
             self._framers[framer.lead] = framer
         self._leads = bytes(self._framers)
+        self._single = len(self._leads) == 1  # _scan's: one lead byte, found with bytes.find
+        self._lead_byte = self._leads[:1]
         self.stats = ParserStats()
         self.reset()
 
@@ -166,8 +168,8 @@ class StreamParser:
         n = len(buf)
         pos = 0
         framers = self._framers
-        single = len(self._leads) == 1
-        lead_byte = self._leads[:1]
+        single = self._single
+        lead_byte = self._lead_byte
         stats = self.stats
         while pos < n:
             i = buf.find(lead_byte, pos) if single else self._find_lead(buf, pos)

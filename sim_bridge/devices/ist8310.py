@@ -54,7 +54,7 @@ import random
 from collections.abc import Sequence
 
 from sim_bridge.world.environment import rotation_body_to_ned
-from sim_bridge.world.truth import Truth
+from sim_bridge.world.truth import Truth, TruthSample
 
 __all__ = ["DEFAULT_MOUNTING", "Ist8310Chip", "mounting_matrix"]
 
@@ -193,18 +193,26 @@ class Ist8310Chip:
                 self._ptr = (self._ptr + 1) & 0xFF
         if not read_len:
             return b""
-        out = bytearray(read_len)
-        data_read = False
         ptr = self._ptr
-        for i in range(read_len):
-            out[i] = self.who_am_i if ptr == _WAI else self._regs[ptr]
-            if _DATA0 <= ptr <= _DATA_LAST:
-                data_read = True
-            ptr = (ptr + 1) & 0xFF
-        self._ptr = ptr
+        end = ptr + read_len
+        if ptr > _WAI and end <= 0x100:
+            # the loop below's common case (no WHO_AM_I, no wrap-around): one slice
+            out = bytes(self._regs[ptr:end])
+            data_read = ptr <= _DATA_LAST and end > _DATA0
+            self._ptr = end & 0xFF
+        else:
+            buf = bytearray(read_len)
+            data_read = False
+            for i in range(read_len):
+                buf[i] = self.who_am_i if ptr == _WAI else self._regs[ptr]
+                if _DATA0 <= ptr <= _DATA_LAST:
+                    data_read = True
+                ptr = (ptr + 1) & 0xFF
+            self._ptr = ptr
+            out = bytes(buf)
         if data_read:
             self._regs[_STAT1] &= ~(_DRDY | _DOR) & 0xFF
-        return bytes(out)
+        return out
 
     # -- internals -------------------------------------------------------------------------
 
@@ -252,7 +260,18 @@ class Ist8310Chip:
         self.measurements += 1
         regs = self._regs
         sample = self.truth.sample(t_us)
-        b = sample.field_body()
+        if type(sample) is TruthSample:
+            # TruthSample.field_body() with each component's three products summed from a
+            # tuple rather than a generator (the same sum of the same floats, faster)
+            r = rotation_body_to_ned(*sample.attitude)
+            m = sample.world.magnetic_field_ned()
+            b = (
+                sum((r[0][0] * m[0], r[1][0] * m[1], r[2][0] * m[2])),
+                sum((r[0][1] * m[0], r[1][1] * m[1], r[2][1] * m[2])),
+                sum((r[0][2] * m[0], r[1][2] * m[1], r[2][2] * m[2])),
+            )
+        else:
+            b = sample.field_body()
         if self.soft_iron is not None:
             b = _mat_vec(self.soft_iron, b)
         h = self.hard_iron_ut

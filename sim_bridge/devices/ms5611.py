@@ -81,6 +81,7 @@ CONVERSION_TIME_US = {  # OSR: (min, typ, max) µs, §1.3
 RESET_RELOAD_US = 2800
 _OSR_OF_BITS = {0x0: 256, 0x2: 512, 0x4: 1024, 0x6: 2048, 0x8: 4096}
 _TIMING = {"min": 0, "typ": 1, "max": 2}
+_CACHE_MAX = 4096  # entries of a code cache (cleared when full: a cache only saves time)
 _CODE_MAX = (1 << 24) - 2  # 0 and 0xFFFFFF look like faults to a host: never produce them
 
 
@@ -141,6 +142,8 @@ class Ms5611Chip:
         self.address = 0x77 if csb == 0 else 0x76
         self.truth = truth
         self._d2_cache: dict[int, int] = {}  # TEMP (0.01 °C) → the D2 code mid-step
+        self._d1_terms: dict[int, tuple[int, int, int]] = {}  # D2 → _terms(D2)
+        self._d1_cache: dict[tuple[int, int], int] = {}  # (P in Pa, D2) → the D1 code mid-step
         self.noise_m = noise_m
         self.delay_us = delay_us
         self.temperature_c = temperature_c
@@ -351,10 +354,23 @@ class Ms5611Chip:
         return min(max(d2, 1), _CODE_MAX)
 
     def _d1_for(self, pressure_pa: float, d2: int) -> int:
-        _, off, sens = self._terms(d2)
+        terms = self._d1_terms.get(d2)
+        if terms is None:
+            if len(self._d1_terms) >= _CACHE_MAX:
+                self._d1_terms.clear()
+            terms = self._d1_terms[d2] = self._terms(d2)
+        _, off, sens = terms
         if sens <= 0:
             return _CODE_MAX
         guess = round((pressure_pa * 2**15 + off) * 2**21 / sens)
+        # The result is the middle of the step of round(P) in the non-decreasing staircase
+        # P(D1): where the searches start (the guess) does not change it when both ends of
+        # the step are found exactly within the searches' bounds, so it is then a function
+        # of (round(P), D2) alone and kept.
+        key = (round(pressure_pa), d2)
+        cached = self._d1_cache.get(key)
+        if cached is not None:
+            return cached
 
         def pressure(d1: int) -> int:  # P = (D1·SENS/2^21 − OFF)/2^15, with floors
             return (d1 * sens // 2**21 - off) // 2**15
@@ -363,8 +379,17 @@ class Ms5611Chip:
         # is within a few counts (the floors), a step about 50 counts wide
         want = round(pressure_pa)
         first = _first_at_least(pressure, want, guess, 64)
-        d1 = (first + _first_at_least(pressure, want + 1, first, 64) - 1) // 2  # mid-step
-        return min(max(d1, 1), _CODE_MAX)
+        last = _first_at_least(pressure, want + 1, first, 64)
+        d1 = (first + last - 1) // 2  # mid-step
+        d1 = min(max(d1, 1), _CODE_MAX)
+        bound = 1 << 26  # _first_at_least's
+        if (-bound < first < bound and -bound < last < bound
+                and pressure(first - 1) < want <= pressure(first)
+                and pressure(last - 1) < want + 1 <= pressure(last)):  # fmt: skip
+            if len(self._d1_cache) >= _CACHE_MAX:
+                self._d1_cache.clear()
+            self._d1_cache[key] = d1
+        return d1
 
 
 def _first_at_least(f: Callable[[int], int], want: int, guess: int, span: int) -> int:

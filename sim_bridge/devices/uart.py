@@ -65,20 +65,32 @@ class _Wire:
             arrived = min(len(data), int((now - start) / per + 1e-6)) if now >= start else 0
             if arrived <= 0:
                 break
-            chunk = data[:arrived]
+            whole = arrived == len(data)
+            chunk = data if whole else data[:arrived]
             if abs(tx_baud - rx_baud) > 0.03 * tx_baud:
                 chunk = _garble(chunk, tx_baud, rx_baud)
             room = self.capacity - len(self.buffer)
-            self.buffer += chunk[:room]
-            self.overruns += max(0, len(chunk) - room)
-            self.received += len(chunk)
-            if arrived == len(data):
+            n = len(chunk)
+            if n <= room:
+                self.buffer += chunk
+            else:
+                self.buffer += chunk[:room]
+                self.overruns += n - room
+            self.received += n
+            if whole:
                 self.inflight.popleft()
             else:
                 self.inflight[0] = (start + per * arrived, per, data[arrived:], tx_baud)
                 break
-        out = bytes(self.buffer[:max_bytes])
-        del self.buffer[:max_bytes]
+        buf = self.buffer
+        if not buf:
+            return b""  # bytes on the wire, none arrived yet
+        if len(buf) <= max_bytes:
+            out = bytes(buf)
+            buf.clear()
+            return out
+        out = bytes(buf[:max_bytes])
+        del buf[:max_bytes]
         return out
 
 
@@ -91,7 +103,10 @@ class _End:
         self._baud = baud
 
     def read(self, max_bytes: int = 4096) -> bytes:
-        return self._rx.receive(self._baud, max_bytes)
+        rx = self._rx
+        if not rx.inflight and not rx.buffer:
+            return b""  # _Wire.receive's idle case, without the call (polled every tick)
+        return rx.receive(self._baud, max_bytes)
 
     def write(self, data: bytes) -> None:
         self._tx.send(data, self._baud)

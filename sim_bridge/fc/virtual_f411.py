@@ -663,6 +663,7 @@ class VirtualF411:
         self._rc_new = False  # a valid frame processed since the last tick
         # rcData and what follows from it alone, composed again only when the raw channels
         # or the failsafe's hold on them change (see _compose_rc)
+        self._stick_memo: tuple[Any, ...] = (None, None, None)
         self._compose_rc(_RC_LIVE)
         # failsafe (failsafe.c state)
         self._valid_rx_at: int | None = None  # validRxDataReceivedAt
@@ -720,11 +721,15 @@ class VirtualF411:
         self._battery = battery  # read by MSP_ANALOG, within this call
         imu = self.imu
         imu.sample(rates_body, specific_force_body)
-        a, k = imu.acc, self._acc_lpf_k
+        a0, a1, a2 = imu.acc
+        k = self._acc_lpf_k
         s1, s2 = self._acc_lpf
-        for i in (0, 1, 2):
-            s1[i] += k * (a[i] - s1[i])
-            s2[i] += k * (s1[i] - s2[i])
+        v = s1[0] = s1[0] + k * (a0 - s1[0])
+        s2[0] += k * (v - s2[0])
+        v = s1[1] = s1[1] + k * (a1 - s1[1])
+        s2[1] += k * (v - s2[1])
+        v = s1[2] = s1[2] + k * (a2 - s1[2])
+        s2[2] += k * (v - s2[2])
         data = self.uart.read(4096)
         if data:
             self._receive(data)
@@ -783,17 +788,17 @@ class VirtualF411:
         angle = self._angle_mode = self._angle_box or self._failsafe_active
 
         # estimation: FLU chip axes to FRD, Q16; the estimator on the interval's mean
-        g, acc = imu.gyro, imu.acc
-        p = _floor(g[0] * _GYRO_Q16 + 0.5)
-        q = _floor(-g[1] * _GYRO_Q16 + 0.5)
-        r = _floor(-g[2] * _GYRO_Q16 + 0.5)
+        g0, g1, g2 = imu.gyro
+        p = _floor(g0 * _GYRO_Q16 + 0.5)
+        q = _floor(-g1 * _GYRO_Q16 + 0.5)
+        r = _floor(-g2 * _GYRO_Q16 + 0.5)
         gs, acs = self._gyro_sum, self._acc_sum
         gs[0] += p
         gs[1] += q
         gs[2] += r
-        acs[0] += acc[0]
-        acs[1] += -acc[1]
-        acs[2] += -acc[2]
+        acs[0] += a0  # imu.acc, unpacked above
+        acs[1] += -a1
+        acs[2] += -a2
         n = self._n_sum = self._n_sum + 1
         if n >= self._attitude_every:
             k = self._acc_k
@@ -1250,26 +1255,47 @@ class VirtualF411:
         self._rc_dirty = False
         self._arm_box = _box_active(self._arm_ranges, rc)
         self._angle_box = _box_active(self._angle_ranges, rc)
-        d_roll, d_pitch, d_yaw = _stick(rc[ROLL]), _stick(rc[PITCH]), _stick(rc[YAW])
-        # (roll, pitch) in angle mode (angles) and in acro (rates), the yaw rate: the rate
-        # curves (rc.c) and, from 4.5, the angle through them (pid.c pidLevel)
-        r_rates, p_rates, y_rates = self._rates
-        angle, from_sp = self._angle_limit, self._angle_from_setpoint
-        sticks = (
-            angle * angle_fraction(r_rates, d_roll, from_sp),
-            -angle * angle_fraction(p_rates, d_pitch, from_sp),
-            r_rates.setpoint(d_roll) * _DEG,
-            -p_rates.setpoint(d_pitch) * _DEG,
-            y_rates.setpoint(d_yaw) * _DEG,
-        )
+        sticks = self._stick_terms(rc[ROLL], rc[PITCH], rc[YAW])
         self._sticks = sticks
-        self._sp_q = tuple(_floor(v * _Q + 0.5) for v in sticks)
+        self._sp_q = (
+            _floor(sticks[0] * _Q + 0.5),
+            _floor(sticks[1] * _Q + 0.5),
+            _floor(sticks[2] * _Q + 0.5),
+            _floor(sticks[3] * _Q + 0.5),
+            _floor(sticks[4] * _Q + 0.5),
+        )
         thr_us = rc[THROTTLE]
         self._thr_low = thr_us <= cfg.mincheck_us
         t = (thr_us - cfg.mincheck_us) / (PWM_RANGE_MAX - cfg.mincheck_us)
         t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
         self._t_q = fx.from_float(t)
         self._collective = cfg.motor_idle + (1 - cfg.motor_idle) * t
+
+    def _stick_terms(self, roll_us: int, pitch_us: int, yaw_us: int) -> tuple[float, ...]:
+        """(roll, pitch) in angle mode (angles) and in acro (rates), the yaw rate, from the
+        sticks' µs: the rate curves (rc.c) and, from 4.5, the angle through them (pid.c
+        pidLevel). Each axis's terms are a pure function of its µs (a whole number within
+        the valid RC range): remembered, as a new RC frame mostly repeats a value seen."""
+        r_rates, p_rates, y_rates = rates = self._rates
+        angle, from_sp = self._angle_limit, self._angle_from_setpoint
+        memo = self._stick_memo
+        if memo[0] is not rates or memo[1] != angle or memo[2] != from_sp:
+            memo = self._stick_memo = (rates, angle, from_sp, {}, {}, {})
+        roll, pitch, yaw = memo[3], memo[4], memo[5]
+        r = roll.get(roll_us)
+        if r is None:
+            d = _stick(roll_us)
+            r = roll[roll_us] = (angle * angle_fraction(r_rates, d, from_sp),
+                                 r_rates.setpoint(d) * _DEG)  # fmt: skip
+        p = pitch.get(pitch_us)
+        if p is None:
+            d = _stick(pitch_us)
+            p = pitch[pitch_us] = (-angle * angle_fraction(p_rates, d, from_sp),
+                                   -p_rates.setpoint(d) * _DEG)  # fmt: skip
+        y = yaw.get(yaw_us)
+        if y is None:
+            y = yaw[yaw_us] = y_rates.setpoint(_stick(yaw_us)) * _DEG
+        return (r[0], p[0], r[1], p[1], y)
 
     @property
     def rx_signal(self) -> bool:

@@ -53,6 +53,7 @@ import heapq
 import ipaddress
 import json
 import math
+import operator
 import random
 import socket
 import time
@@ -71,6 +72,7 @@ from protocol.espnow import (
     frame_length,
     max_data_len,
 )
+from sim_bridge.links.sockets import _readable
 from sim_bridge.world.clock import SimClock
 
 __all__ = [
@@ -246,12 +248,16 @@ class SimRadio(_Station):
 
     def receive(self) -> list[RadioFrame]:
         self.air.pump()
+        if not self._rx:
+            return []  # polled every tick: mostly nothing
         out = list(self._rx)
         self._rx.clear()
         return out
 
     def sent(self) -> list[tuple[bytes, bool]]:
         self.air.pump()
+        if not self._callbacks:
+            return []
         out, self._callbacks = self._callbacks, []
         return out
 
@@ -523,8 +529,12 @@ class Air:
     def pump(self) -> int:
         """Deliver what has arrived by now (packets, send callbacks); returns how many
         events ran. The radios' ``receive`` and ``sent`` call it; a runner may too."""
-        now = self.now_us()
         events = self._events
+        if not events:
+            return 0
+        now = self._now()  # now_us() without the call
+        if type(now) is not int:
+            now = int(now)
         n = 0
         while events and events[0][0] <= now:
             _, _, action = heapq.heappop(events)
@@ -670,6 +680,7 @@ class UdpAir:
             sock.close()
             raise OSError(exc.errno, f"UdpAir: cannot bind {host}:{port}: {exc.strerror}") from exc
         self._sock = sock
+        self._incoming = _readable(sock)
         self.host = host
         self.port: int = sock.getsockname()[1]
         self.address = (host, self.port)
@@ -679,6 +690,8 @@ class UdpAir:
         self._remote: dict[tuple[str, int], dict[bytes, _RemoteStation]] = {}
         self._last_hello = -math.inf
         self._last_shape: str | None = None
+        self._shape_fields: list[Any] = []  # what _shape() last built its string from
+        self._shape_text = ""
         self.closed = False
         self.stats = {
             "hellos_sent": 0,
@@ -720,7 +733,7 @@ class UdpAir:
                 del self._told[peer]
         # a radio that comes, goes or changes channel or power is announced at once; a
         # moving one at the hello interval
-        shape = self._announcement(positions=False)
+        shape = self._shape()
         if shape != self._last_shape or now - self._last_hello >= self.hello_interval_s:
             self._hello_all(shape)
         return n
@@ -741,6 +754,19 @@ class UdpAir:
         self.close()
 
     # -- hellos ------------------------------------------------------------------------------
+
+    def _shape(self) -> str:
+        """``_announcement(positions=False)``, asked every pump: built again only when a
+        radio's fields in it are not the very objects they were at the last build (the
+        string is a function of them, and building it costs far more than comparing)."""
+        fields: list[Any] = []
+        for radio in self.air.radios:
+            fields += (radio.mac, radio.channel, radio.espnow_version, radio.powered)
+        old = self._shape_fields
+        if len(fields) != len(old) or not all(map(operator.is_, fields, old)):
+            self._shape_fields = fields
+            self._shape_text = self._announcement(positions=False)
+        return self._shape_text
 
     def _announcement(self, positions: bool = True) -> str:
         radios = []
@@ -846,6 +872,8 @@ class UdpAir:
 
     def _read(self) -> int:
         n = 0
+        if not self._incoming():
+            return n  # the first recvfrom would raise BlockingIOError (every pump, mostly)
         for _ in range(_RECV_PER_PUMP):
             try:
                 datagram, sender = self._sock.recvfrom(_MAX_DATAGRAM)

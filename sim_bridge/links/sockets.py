@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import contextlib
 import ipaddress
+import select
 import socket
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -148,6 +150,16 @@ class UdpLink(_OsLink):
         return []
 
 
+def _readable(sock: socket.socket) -> Callable[[], bool]:
+    """A test without waiting of whether ``sock`` is readable (for a listening socket: a
+    connection to accept), or in error (then the call on it raises at once)."""
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        poller.register(sock, select.POLLIN)
+        return lambda: bool(poller.poll(0))
+    return lambda: bool(select.select([sock], [], [sock], 0) != ([], [], []))
+
+
 class TcpServerLink(_StreamLink):
     """A TCP server that is one end of a line, as Betaflight SITL's UART ports are: it holds
     one client at a time (a second connection is accepted and closed at once); the client
@@ -172,7 +184,9 @@ class TcpServerLink(_StreamLink):
         self.port = server.getsockname()[1]
         super().__init__(f"tcp-listen://{_netloc(host, self.port)}", tx_buffer)
         self._server = server
+        self._pending_client = _readable(server)  # a connection waits in the backlog
         self._client: socket.socket | None = None
+        self._client_ready: Callable[[], bool] | None = None  # _readable(self._client)
         self._baud = baud
         self.clients = 0  # connections served so far
 
@@ -182,7 +196,8 @@ class TcpServerLink(_StreamLink):
         return self._client is not None
 
     def _accept(self) -> None:
-        while True:
+        # polled every tick: asking first spares the common case accept()'s exception
+        while self._pending_client():
             try:
                 conn, _ = self._server.accept()
             except (BlockingIOError, InterruptedError):
@@ -192,6 +207,7 @@ class TcpServerLink(_StreamLink):
             if self._client is None:
                 conn.setblocking(False)
                 self._client = conn
+                self._client_ready = _readable(conn)
                 self.clients += 1
             else:
                 conn.close()
@@ -201,6 +217,7 @@ class TcpServerLink(_StreamLink):
             with contextlib.suppress(OSError):
                 self._client.close()
             self._client = None
+            self._client_ready = None
             self._pending.clear()
 
     def read(self, max_bytes: int = 4096) -> bytes:
@@ -210,6 +227,9 @@ class TcpServerLink(_StreamLink):
         if self._client is None:
             return b""
         self.pump()
+        ready = self._client_ready
+        if ready is not None and not ready():
+            return b""  # what recv()'s BlockingIOError below returns, without raising it
         try:
             data = self._client.recv(max_bytes)
         except (BlockingIOError, InterruptedError):

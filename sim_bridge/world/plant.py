@@ -314,7 +314,13 @@ class Battery:
     def draw(self, power_w: float, dt: float) -> None:
         """Deliver ``power_w`` for ``dt`` s: I from P = (OCV − I·R)·I (the smaller root; at
         more than the pack's maximum power OCV²/4R it delivers that, at I = OCV/2R)."""
-        ocv = self.open_circuit_voltage()
+        # open_circuit_voltage() written out (every tick)
+        f = self.soc * 20.0
+        i = int(f)
+        if i > 19:
+            i = 19
+        lo = LIPO_CELL_OCV[i]
+        ocv = self.cells * (lo + (LIPO_CELL_OCV[i + 1] - lo) * (f - i))
         r = self.r_ohm
         if r > 0.0:
             disc = ocv * ocv - 4.0 * r * power_w
@@ -394,6 +400,9 @@ class Plant:
         # a contact model's cheap "nothing within reach" test, if it has one
         self._may_touch = getattr(contact, "may_touch", None)
         self._end_terms: tuple[float, ...] = ()  # _u_terms of the motor state _free_rk4 ended in
+        # (φ, θ, ψ, their sines and cosines) of the last state _evaluate_free saw, the float
+        # objects themselves: the first RK4 stage from that state takes them
+        self._trig: tuple[Any, ...] = (None,) * 9
         self._asleep = False  # resting on the ground with nothing changing (see step)
         self._sleep_key: list[Any] = []
         self.steps = 0
@@ -501,7 +510,10 @@ class Plant:
             raise ValueError(f"motor PWM ratios must be in [0, 1], got {tuple(pwm)!r}")
         if not dt > 0.0:
             raise ValueError(f"time step must be positive, got {dt!r}")
-        u = (float(u1), float(u2), float(u3), float(u4))
+        if type(u1) is float and type(u2) is float and type(u3) is float and type(u4) is float:
+            u = (u1, u2, u3, u4)  # float() of each would return it
+        else:
+            u = (float(u1), float(u2), float(u3), float(u4))
         if self._asleep:
             if u == self._u and self._sleep_key == [
                 self.x,
@@ -521,11 +533,25 @@ class Plant:
             self._advance_contact(u, dt, self.substeps(dt, self._obstacle))
         else:
             x1, m1 = self._free_rk4(x0, self._m, u, dt)
-            if not self._touching(x1):
+            p = self.params
+            # _touching's and _accept_free's common case (in the air, no contact model, no
+            # memory to commit) without the calls
+            if (p.ground and x1[10] + self._reach > p.ground_z_m) or self.contact is not None:
+                touching = self._touching(x1)
+            else:
+                touching = False
+            if touching:
+                self._enter_contact(u, dt)
+            elif self._commit is not None:
                 self._accept_free(x1, m1, dt)
                 self._free_key = list(x1)
             else:
-                self._enter_contact(u, dt)
+                self.x = x1
+                self._m = m1
+                self.t += dt
+                self._active = False
+                self.substeps_taken += 1
+                self._free_key = list(x1)
         if self._active and (self._memoryless or not self._obstacle):
             # at rest on the ground, nothing changing: the next ticks would repeat this one
             x1 = self.x
@@ -539,7 +565,11 @@ class Plant:
                 ]
         self._u = u
         self.steps += 1
-        self.battery.draw(self._power(), dt)
+        mm = self._m  # _power() written out
+        power = self.params.avionics_power_w + self._p_full * (
+            mm[0] ** 1.5 + mm[1] ** 1.5 + mm[2] ** 1.5 + mm[3] ** 1.5
+        )
+        self.battery.draw(power, dt)
 
     def _power(self) -> float:
         """Electrical power drawn from the battery (W) at the motors' current PWM."""
@@ -582,6 +612,112 @@ class Plant:
     ) -> tuple[list[float], list[float]]:
         """One RK4 step of ``dt`` from state ``x`` and motor state ``m0`` without ground or
         contact forces: the end state and motor state."""
+        mb = self.external_moment_body
+        if mb[0] != 0.0 or mb[1] != 0.0 or mb[2] != 0.0:
+            return self._free_rk4_moment(x, m0, u, dt)
+        # _free_rk4_moment's stages written out (no calls: at 1 kHz per drone they cost more
+        # than the arithmetic), the same expressions in the same order, so the same bits
+        p = self.params
+        if p.motor_tau_s > 0.0:
+            s1, s2, s4, m_end = self._motor_inputs(u, m0, dt)
+        else:
+            s1 = s2 = s4 = self._u_terms(u)
+            m_end = list(u)
+        t1, kphi1, kth1, kpsi1, g21, g41 = s1
+        t2, kphi2, kth2, kpsi2, g22, g42 = s2
+        t4, kphi4, kth4, kpsi4, g24, g44 = s4
+        c = self._c
+        a1, a3, a5, im, cdm, g = c[0], c[2], c[4], c[8], c[9], c[10]
+        fx, fy, fz = self.external_force_ned
+        wx, wy, wz = self.wind_ned
+        drag = p.drag_n_per_mps
+        ax0 = (fx + drag * wx) * im
+        ay0 = (fy + drag * wy) * im
+        az0 = g + (fz + drag * wz) * im
+        sin, cos = math.sin, math.cos
+        ph, dph, th, dth, ps, dps, X, vx, Y, vy, Z, vz = x
+        h = dt
+        hh = 0.5 * h
+        q4 = 0.25 * h * h
+        q2 = 2.0 * q4
+        # A
+        trig = self._trig
+        if trig[0] is ph and trig[1] is th and trig[2] is ps:  # the read-outs' at this state
+            _, _, _, sphi, cphi, sth, cth, spsi, cpsi = trig
+        else:
+            sphi, cphi = sin(ph), cos(ph)
+            sth, cth = sin(th), cos(th)
+            spsi, cpsi = sin(ps), cos(ps)
+        cs = cphi * sth
+        A0 = a1 * dth * dps + g21 * dth + kphi1
+        A1 = a3 * dph * dps - g41 * dph + kth1
+        A2 = a5 * dph * dth + kpsi1
+        A3 = ax0 - t1 * (cs * cpsi + sphi * spsi) - cdm * vx
+        A4 = ay0 - t1 * (cs * spsi - sphi * cpsi) - cdm * vy
+        A5 = az0 - t1 * cphi * cth - cdm * vz
+        # B
+        phb, thb, psb = ph + hh * dph, th + hh * dth, ps + hh * dps
+        dphb, dthb, dpsb = dph + hh * A0, dth + hh * A1, dps + hh * A2
+        sphi, cphi = sin(phb), cos(phb)
+        sth, cth = sin(thb), cos(thb)
+        spsi, cpsi = sin(psb), cos(psb)
+        cs = cphi * sth
+        B0 = a1 * dthb * dpsb + g22 * dthb + kphi2
+        B1 = a3 * dphb * dpsb - g42 * dphb + kth2
+        B2 = a5 * dphb * dthb + kpsi2
+        B3 = ax0 - t2 * (cs * cpsi + sphi * spsi) - cdm * (vx + hh * A3)
+        B4 = ay0 - t2 * (cs * spsi - sphi * cpsi) - cdm * (vy + hh * A4)
+        B5 = az0 - t2 * cphi * cth - cdm * (vz + hh * A5)
+        # C
+        phc, thc, psc = phb + q4 * A0, thb + q4 * A1, psb + q4 * A2
+        dphc, dthc, dpsc = dph + hh * B0, dth + hh * B1, dps + hh * B2
+        sphi, cphi = sin(phc), cos(phc)
+        sth, cth = sin(thc), cos(thc)
+        spsi, cpsi = sin(psc), cos(psc)
+        cs = cphi * sth
+        C0 = a1 * dthc * dpsc + g22 * dthc + kphi2
+        C1 = a3 * dphc * dpsc - g42 * dphc + kth2
+        C2 = a5 * dphc * dthc + kpsi2
+        C3 = ax0 - t2 * (cs * cpsi + sphi * spsi) - cdm * (vx + hh * B3)
+        C4 = ay0 - t2 * (cs * spsi - sphi * cpsi) - cdm * (vy + hh * B4)
+        C5 = az0 - t2 * cphi * cth - cdm * (vz + hh * B5)
+        # D
+        ph1, th1, ps1 = ph + h * dph, th + h * dth, ps + h * dps  # the end state's too
+        phd, thd, psd = ph1 + q2 * B0, th1 + q2 * B1, ps1 + q2 * B2
+        dphd, dthd, dpsd = dph + h * C0, dth + h * C1, dps + h * C2
+        sphi, cphi = sin(phd), cos(phd)
+        sth, cth = sin(thd), cos(thd)
+        spsi, cpsi = sin(psd), cos(psd)
+        cs = cphi * sth
+        D0 = a1 * dthd * dpsd + g24 * dthd + kphi4
+        D1 = a3 * dphd * dpsd - g44 * dphd + kth4
+        D2 = a5 * dphd * dthd + kpsi4
+        D3 = ax0 - t4 * (cs * cpsi + sphi * spsi) - cdm * (vx + h * C3)
+        D4 = ay0 - t4 * (cs * spsi - sphi * cpsi) - cdm * (vy + h * C4)
+        D5 = az0 - t4 * cphi * cth - cdm * (vz + h * C5)
+        q6 = h * h / 6.0
+        h6 = h / 6.0
+        x1 = [
+            ph1 + q6 * (A0 + B0 + C0),
+            dph + h6 * (A0 + 2.0 * (B0 + C0) + D0),
+            th1 + q6 * (A1 + B1 + C1),
+            dth + h6 * (A1 + 2.0 * (B1 + C1) + D1),
+            ps1 + q6 * (A2 + B2 + C2),
+            dps + h6 * (A2 + 2.0 * (B2 + C2) + D2),
+            X + h * vx + q6 * (A3 + B3 + C3),
+            vx + h6 * (A3 + 2.0 * (B3 + C3) + D3),
+            Y + h * vy + q6 * (A4 + B4 + C4),
+            vy + h6 * (A4 + 2.0 * (B4 + C4) + D4),
+            Z + h * vz + q6 * (A5 + B5 + C5),
+            vz + h6 * (A5 + 2.0 * (B5 + C5) + D5),
+        ]
+        self._end_terms = s4  # the input terms at m_end, for the read-outs at x1
+        return x1, m_end
+
+    def _free_rk4_moment(
+        self, x: list[float], m0: list[float], u: tuple[float, ...], dt: float
+    ) -> tuple[list[float], list[float]]:
+        """``_free_rk4`` with an external moment on the body."""
         s1, s2, s4, m_end = self._motor_inputs(u, m0, dt)
         a1, _, a3, _, a5, _, _, _, _, cdm, g = self._c
         fx, fy, fz = self.external_force_ned
@@ -900,6 +1036,7 @@ class Plant:
         sphi, cphi = math.sin(ph), math.cos(ph)
         sth, cth = math.sin(th), math.cos(th)
         spsi, cpsi = math.sin(ps), math.cos(ps)
+        self._trig = (ph, th, ps, sphi, cphi, sth, cth, spsi, cpsi)  # for the next _free_rk4
         r02 = cphi * sth * cpsi + sphi * spsi
         r12 = cphi * sth * spsi - sphi * cpsi
         r22 = cphi * cth
@@ -1054,13 +1191,18 @@ class Plant:
 
     def truth(self, world: World | None = None) -> TruthSample:
         """The current state as the virtual sensors consume it."""
+        # position(), velocity(), acceleration(), attitude() and body_rates(), the read-outs
+        # taken once
+        cur = self._readouts()
+        x, a = self.x, cur[1]
+        rem = math.remainder
         return TruthSample(
             round(self.t * 1e6),
-            self.position(),
-            self.velocity(),
-            self.acceleration(),
-            self.attitude(),
-            self.body_rates(),
+            (x[6], x[8], x[10]),
+            (x[7], x[9], x[11]),
+            (a[3], a[4], a[5]),
+            (rem(x[0], _TWO_PI), rem(x[2], _TWO_PI), rem(x[4], _TWO_PI)),
+            cur[4],
             world if world is not None else World(),
         )
 
