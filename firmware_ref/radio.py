@@ -299,17 +299,24 @@ class RadioEndpoint:
         received frame holds.
         """
         self._now = now_us
-        for frame in self._radio.receive():
-            self._receive(frame, now_us, fw)
-        for _mac, ok in self._radio.sent():
-            self.stats[STAT_TX_OK if ok else STAT_TX_FAIL] += 1
+        radio = self._radio
+        frames = radio.receive()
+        if frames:  # polled every tick: mostly nothing
+            for frame in frames:
+                self._receive(frame, now_us, fw)
+        callbacks = radio.sent()
+        if callbacks:
+            for _mac, ok in callbacks:
+                self.stats[STAT_TX_OK if ok else STAT_TX_FAIL] += 1
         fw.sensors.link_rx_us = self.link_rx_us
-        if self._next_hb is None or now_us >= self._next_hb:
-            self._next_hb = self._next_due(self._next_hb, self._hb_period, now_us)
+        next_hb = self._next_hb
+        if next_hb is None or now_us >= next_hb:
+            self._next_hb = self._next_due(next_hb, self._hb_period, now_us)
             self._send(self._heartbeat(now_us, fw))
             self.stats[STAT_HEARTBEAT_SENT] += 1
-        if self._next_tlm is None or now_us >= self._next_tlm:
-            self._next_tlm = self._next_due(self._next_tlm, self._tlm_period, now_us)
+        next_tlm = self._next_tlm
+        if next_tlm is None or now_us >= next_tlm:
+            self._next_tlm = self._next_due(next_tlm, self._tlm_period, now_us)
             self._send(self._telemetry(now_us, fw))
             self.stats[STAT_TELEMETRY_SENT] += 1
 

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import operator
 import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, ClassVar
 
 from protocol.espnow import ESP_NOW_MAX_DATA_LEN
@@ -507,20 +508,41 @@ class _StructPayload:
     DEFAULTS: ClassVar[dict[str, int]] = {}  # fields that may be left out, and their value
     _STRUCT: ClassVar[struct.Struct]
 
+    _NAMES: ClassVar[frozenset[str]]
+    _GET: ClassVar[Callable[[Any], tuple[int, ...]]]
+    # the fields narrower than their struct code, as (index, lowest, highest, extra)
+    _NARROW: ClassVar[tuple[tuple[int, int, int, tuple[int, ...]], ...]]
+    _DIRECT: ClassVar[bool]  # from_bytes may set the fields itself (the constructor is ours)
+
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        cls._STRUCT = struct.Struct("<" + "".join(f[1] for f in cls.FIELDS))
+        fields = cls.FIELDS
+        cls._STRUCT = struct.Struct("<" + "".join(f[1] for f in fields))
+        cls._NAMES = frozenset(f[0] for f in fields)
+        if len(fields) > 1:
+            cls._GET = operator.attrgetter(*(f[0] for f in fields))
+        else:  # attrgetter of one name gives the value, not a 1-tuple
+            cls._GET = staticmethod(lambda obj: tuple(getattr(obj, f[0]) for f in fields))
+        cls._NARROW = tuple(
+            (i, lo, hi, extra)
+            for i, (_name, code, lo, hi, extra) in enumerate(fields)
+            if (lo, hi) != _INT_RANGE[code] or extra
+        )
+        cls._DIRECT = cls.__init__ is _StructPayload.__init__
 
     def __init__(self, **values: int) -> None:
-        names = {f[0] for f in self.FIELDS}
-        unknown = set(values) - names
-        if unknown:
+        if not self._NAMES.issuperset(values):
+            unknown = set(values) - self._NAMES
             raise ValueError(f"{sorted(unknown)[0]}: not a field of {type(self).__name__}")
+        defaults = self.DEFAULTS
         for field in self.FIELDS:
-            value = values.get(field[0], self.DEFAULTS.get(field[0]))
+            name, _code, lo, hi, extra = field
+            value = values.get(name, defaults.get(name))
             if value is None:
-                raise ValueError(f"{field[0]}: missing")
-            setattr(self, field[0], _check_int(field, value))
+                raise ValueError(f"{name}: missing")
+            if type(value) is not int or not (lo <= value <= hi or value in extra):
+                value = _check_int(field, value)  # raises, or passes an int subclass on
+            setattr(self, name, value)
 
     @property
     def name(self) -> str:
@@ -531,7 +553,7 @@ class _StructPayload:
         return {f[0]: getattr(self, f[0]) for f in self.FIELDS}
 
     def to_bytes(self) -> bytes:
-        return self._STRUCT.pack(*(getattr(self, f[0]) for f in self.FIELDS))
+        return self._STRUCT.pack(*self._GET(self))
 
     @classmethod
     def from_bytes(cls, data: bytes) -> _StructPayload:
@@ -541,7 +563,20 @@ class _StructPayload:
                 MALFORMED,
                 f"{TYPE_NAMES[cls.TYPE]} payload is {cls._STRUCT.size} bytes, got {len(data)}",
             )
-        values = dict(zip((f[0] for f in cls.FIELDS), cls._STRUCT.unpack(data), strict=True))
+        unpacked = cls._STRUCT.unpack(data)
+        if cls._DIRECT:
+            # struct gives ints in range of their codes: only the narrower fields need a
+            # check, and when they pass, cls(**values) would set each one as it is
+            for i, lo, hi, extra in cls._NARROW:
+                v = unpacked[i]
+                if not (lo <= v <= hi or v in extra):
+                    break
+            else:
+                obj = object.__new__(cls)
+                for field, v in zip(cls.FIELDS, unpacked, strict=True):
+                    setattr(obj, field[0], v)
+                return obj
+        values = dict(zip((f[0] for f in cls.FIELDS), unpacked, strict=True))
         try:
             return cls(**values)
         except ValueError as exc:

@@ -523,16 +523,17 @@ class NeoM8:
             self._started = True
             self._last_valid_us = now_us
             self._enter_baud(0, now_us)
-        if now_us >= self._backoff.next_us:
+        backoff = self._backoff
+        if now_us >= backoff.next_us:
             try:
                 data = self._uart.read(self._rx_max)
             except HalError:
                 self.stats["uart_errors"] += 1
-                self._backoff.failed(now_us)
+                backoff.failed(now_us)
                 data = b""
             else:
-                if self._backoff.failures:
-                    self._backoff.succeeded()
+                if backoff.failures:
+                    backoff.succeeded()
             if data:
                 self._receive(data, now_us)
         if now_us >= self._next_us:
