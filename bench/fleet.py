@@ -20,15 +20,24 @@ as the user runs it, in real time for ``--seconds`` of simulated time, with a gr
 in this process that arms every drone and takes it off to 2 m through the relay (as an
 operator would) and keeps the link; then each process's report: its ticks, p99 lateness and
 missed ticks (a tick that started a whole period late), and whether it warned that it fell
-behind. The largest N whose every process missed no tick, beside the same N in one process
-(the peer).
+behind. The largest N kept in real time (no lag warning, at most 0.1 s behind at the end),
+any N with every tick on time, and the same largest N in one process (the peer). The
+machine's speed (µs per hovering drone tick, unpaced) is measured before and after the
+table: a VM's speed changes with its neighbours, and the sizes it keeps with it.
+
+Stages (``--stages``): what one hovering drone's tick costs, stage by stage (the plant's
+truth for the chips, the virtual chips, the firmware, the virtual F411, the plant's step, and
+the air and relay per drone), three rounds, and each stage's share of the whole.
 
     python bench/fleet.py [--rounds 40] [--realtime 8 12 16 18] [--workers 2] [--seconds 40]
+    python bench/fleet.py --stages [--against TREE]   # TREE: e.g. `git archive REV | tar x`
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import re
 import socket
 import subprocess
@@ -43,7 +52,7 @@ from groundstation.fleet import Fleet
 from groundstation.link import GroundStation, RelayLink
 from groundstation.service import FleetService
 from protocol import fleet as fp
-from sim_bridge.runs.fleet import FleetConfig, FleetSil
+from sim_bridge.runs.fleet import TICK_US, FleetConfig, FleetSil
 
 KEY = fp.generate_key(bytes(range(32)))
 HEADROOM = 1.25
@@ -123,6 +132,92 @@ def hover_rtf(drones: int, seconds: float = 4.0) -> float:
         sim.close()
 
 
+STAGES = ("plant truth", "virtual chips", "firmware", "virtual F411", "plant step")
+
+
+def stage_costs(drones: int = 4, ticks: int = 5000) -> dict[str, float]:
+    """µs per hovering drone tick of each stage of ``DroneSim.tick`` (and the air and relay,
+    per drone), the drones flown up as in :func:`hover_rtf`, unpaced."""
+    sim = FleetSil(FleetConfig(drones=drones, seed=2, serial="tcp-listen://127.0.0.1:0",
+                               key=KEY, realtime=False,
+                               overrides={"cmd.link_loss_land_ms": 600_000}))  # fmt: skip
+    clock = time.perf_counter_ns
+    spent = dict.fromkeys((*STAGES, "air and relay"), 0)
+    try:
+        sim.run(2.0)
+        for d in sim.drones:
+            d.firmware.commander.arm()
+        sim.run(0.2)
+        for d in sim.drones:
+            d.firmware.commander.takeoff(2.0)
+        sim.run(5.0)
+        for _ in range(ticks):  # FleetSil.step and DroneSim.tick, timed stage by stage
+            now = sim.ticks * TICK_US
+            sim.clock.set(now)
+            t0 = clock()
+            sim.air.pump()
+            spent["air and relay"] += clock() - t0
+            for d in sim.drones:
+                plant = d.plant
+                t0 = clock()
+                _, _, _, rates, f_body, _ = plant.sensor_truth()
+                t1 = clock()
+                d.rig.step(now)
+                t2 = clock()
+                cmd = d.firmware.tick(now)
+                t3 = clock()
+                pwm = d.fc_line.pwm(now, cmd, d.firmware, rates, f_body, plant)
+                t4 = clock()
+                plant.step(pwm, TICK_US * 1e-6)
+                t5 = clock()
+                for name, a, b in zip(STAGES, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5),
+                                      strict=True):  # fmt: skip
+                    spent[name] += b - a
+            t0 = clock()
+            sim.relay.update(now)
+            spent["air and relay"] += clock() - t0
+            sim.ticks += 1
+    finally:
+        sim.close()
+    return {name: ns / 1000 / ticks / drones for name, ns in spent.items()}
+
+
+def _stage_costs_in(tree: str) -> dict[str, float]:
+    """:func:`stage_costs` of another source tree (a checkout of an earlier commit), in a
+    process started there so that its packages are the ones imported."""
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import fleet; "
+            "print(json.dumps(fleet.stage_costs()))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code, os.path.dirname(os.path.abspath(__file__))],
+                         cwd=tree, check=True, capture_output=True, text=True).stdout  # fmt: skip
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def stages_table(rounds: int = 3, against: str | None = None) -> None:
+    print("\nstages of a hovering drone's tick, µs (4 drones, unpaced), per round:")
+    runs, peers = [], []
+    for _ in range(rounds):  # interleaved with the peer tree: the machine's speed drifts
+        runs.append(stage_costs())
+        if against is not None:
+            peers.append(_stage_costs_in(against))
+    for name in runs[0]:
+        print(f"  {name:14s} " + " / ".join(f"{r[name]:5.1f}" for r in runs))
+    totals = [sum(r.values()) for r in runs]
+    print(f"  {'total':14s} " + " / ".join(f"{t:5.1f}" for t in totals))
+    shares = ", ".join(f"{name} {runs[0][name] / totals[0]:.0%}" for name in runs[0])
+    print(f"  share of the total (round 1): {shares}")
+    if peers:
+        best = min(totals)
+        peer_totals = [sum(r.values()) for r in peers]
+        print(f"  {against}: total " + " / ".join(f"{t:5.1f}" for t in peer_totals))
+        for name in runs[0]:
+            mine, theirs = min(r[name] for r in runs), min(r[name] for r in peers)
+            print(
+                f"    {name:14s} best {theirs:5.1f} there, {mine:5.1f} here ({mine / theirs:.2f}×)"
+            )
+        print(f"  best total here / there: {best:.1f} / {min(peer_totals):.1f} µs = "
+              f"{best / min(peer_totals):.2f}×")  # fmt: skip
+
+
 _REPORT = re.compile(r"(?:drones? (\d+)(?:–(\d+))?: )?stopped after ([\d.]+) s; tick jitter "
                      r"p99 ([\d.]+) µs, (\d+) missed ticks, (\d+) ms behind")  # fmt: skip
 KEPT_LAG_MS = 100  # "in real time": never warned (LagWatch: 0.1 s) and at most this behind
@@ -191,8 +286,16 @@ def realtime_fleet(drones: int, workers: int, seconds: float) -> dict:
     }
 
 
+def tick_cost_us(drones: int = 4, seconds: float = 3.0) -> float:
+    """This machine's speed now: µs of one process per hovering drone's tick, unpaced."""
+    return 1e6 / (hover_rtf(drones, seconds) * 1000 * drones)
+
+
 def realtime_table(sizes: list[int], workers: int, seconds: float) -> None:
-    print(f"\nreal time, {workers} worker processes, {seconds:g} s simulated, a ground station "
+    # the host's speed varies (a VM's neighbours): it is measured before and after the table
+    print(f"\nthis machine before: {tick_cost_us():.1f} µs per hovering drone tick (4 drones, "
+          "unpaced, one process)")  # fmt: skip
+    print(f"real time, {workers} worker processes, {seconds:g} s simulated, a ground station "
           "flying them:")  # fmt: skip
     held = []
     for n in sizes:
@@ -203,9 +306,12 @@ def realtime_table(sizes: list[int], workers: int, seconds: float) -> None:
                           f"{s[4]} ms behind at the end" for s in r["shares"])  # fmt: skip
         print(f"  {n:2d} drones: {parts}; missed {100 * missed / ticks:.1f} % of ticks; lag "
               f"warnings {r['warnings']}; airborne {r['airborne']}/{n}", flush=True)  # fmt: skip
+        if r["shares"] and missed == 0:
+            print(f"  {n:2d} drones: every tick on time")
         kept = r["shares"] and all(s[4] <= KEPT_LAG_MS for s in r["shares"])
         if kept and r["warnings"] == 0:
             held.append(n)
+    print(f"this machine after: {tick_cost_us():.1f} µs per hovering drone tick")
     if not held:
         print(f"  no size kept within {KEPT_LAG_MS} ms of real time")
         return
@@ -227,8 +333,14 @@ def main() -> int:
                     help="only these real-time sizes, in worker processes")  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--stages", action="store_true", help="only the cost of each tick stage")
+    ap.add_argument("--against", metavar="TREE",
+                    help="with --stages: the same in another source tree (the peer)")  # fmt: skip
     args = ap.parse_args()
     print(f"python {sys.version.split()[0]}")
+    if args.stages:
+        stages_table(against=args.against)
+        return 0
     if args.realtime:
         realtime_table(args.realtime, args.workers, args.seconds)
         return 0
