@@ -73,6 +73,7 @@ Telemetry sources (``fw`` is the ``firmware_ref.firmware.Firmware``):
 | ground_age_ms             | now − :attr:`link_rx_us` (65535 if none yet)              |
 | uptime_ms                 | ``now_us // 1000`` (wraps at 2³²)                          |
 | mission_item, mission_count | ``fw.commander.mission_progress``, ``mission_count``     |
+| p/q/r_mrad_s              | ``fw.sensors`` p, q, r (the gyro's body rates; saturated)  |
 
 Link quality: the share of the ground station's 1 Hz HEARTBEATs (§4.5, §7.2) received over
 the last 5 s — the ones unicast to this drone once the ground station has addressed it,
@@ -501,6 +502,9 @@ class RadioEndpoint:
             uptime_ms=(now // 1000) & _U32,
             mission_item=_clamp(fw.commander.mission_progress, 0, 255),
             mission_count=fw.commander.mission_count,
+            p_mrad_s=_clamp(_milli(sensors.p), -32768, 32767),
+            q_mrad_s=_clamp(_milli(sensors.q), -32768, 32767),
+            r_mrad_s=_clamp(_milli(sensors.r), -32768, 32767),
         )
 
     @staticmethod

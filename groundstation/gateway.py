@@ -23,7 +23,7 @@ What each system sends (``rate_hz``, default 5 Hz, for all but HEARTBEAT):
   for a mode this version does not know.
 - From the latest TELEMETRY, while it is younger than ``TELEMETRY_STALE_S``:
   EXTENDED_SYS_STATE (the landed state of its mode, :data:`LANDED_STATE`),
-  ATTITUDE (rad; the telemetry has no body rates: sent as 0), LOCAL_POSITION_NED (the
+  ATTITUDE (rad, and the body rates in rad/s), LOCAL_POSITION_NED (the
   drone's home frame, m and m/s), SYS_STATUS (battery mV; remaining % or -1 when unknown;
   current -1; sensor bitmaps from the health flags, :data:`HEALTH_SENSORS`;
   ``drop_rate_comm`` from the link quality the ground station measures), GPS_RAW_INT
@@ -352,6 +352,9 @@ def telemetry_messages(drone: DroneState, now: float) -> list[mav.MAVLinkMessage
             math.radians(t.roll_cdeg / 100),
             math.radians(t.pitch_cdeg / 100),
             math.radians(t.yaw_cdeg / 100),
+            t.p_mrad_s / 1000,
+            t.q_mrad_s / 1000,
+            t.r_mrad_s / 1000,
         ),
         mav.make_message(
             "LOCAL_POSITION_NED",

@@ -130,7 +130,7 @@ __all__ = [
 # -- constants -------------------------------------------------------------------------------
 
 FLEET_MAGIC = b"CQ"
-FLEET_VERSION = 3  # 3: MISSION_UPLOAD/MISSION_START, TELEMETRY mission_item/mission_count
+FLEET_VERSION = 3  # 3: MISSION_UPLOAD/MISSION_START; TELEMETRY's mission progress, body rates
 # (2: COMMAND carries original_seq, a retransmission names its first attempt)
 HEADER_LEN = 26
 TAG_LEN = 16
@@ -595,7 +595,7 @@ class _StructPayload:
 class Telemetry(_StructPayload):
     """TELEMETRY (drone → ground, 10 Hz): mode, NED state, attitude, battery, GNSS, link,
     the uploaded mission's progress (``mission_item`` of ``mission_count``; both 0 by
-    default: no mission)."""
+    default: no mission) and the body rates (mrad/s, FRD; 0 by default)."""
 
     TYPE = TELEMETRY
     FIELDS = (
@@ -620,8 +620,14 @@ class Telemetry(_StructPayload):
         _f("uptime_ms", "I"),
         _f("mission_item", "B"),
         _f("mission_count", "B", 0, MISSION_MAX_ITEMS),
+        _f("p_mrad_s", "h"),
+        _f("q_mrad_s", "h"),
+        _f("r_mrad_s", "h"),
     )
-    DEFAULTS: ClassVar[dict[str, int]] = {"mission_item": 0, "mission_count": 0}  # no mission
+    # may be left out: no mission, not rotating
+    DEFAULTS: ClassVar[dict[str, int]] = {
+        "mission_item": 0, "mission_count": 0, "p_mrad_s": 0, "q_mrad_s": 0, "r_mrad_s": 0,
+    }  # fmt: skip
     __slots__ = tuple(f[0] for f in FIELDS)
 
 

@@ -780,6 +780,18 @@ def test_telemetry_and_heartbeat_fields():
     assert (p.mission_item, p.mission_count) == (0, 0)  # no mission uploaded
 
 
+def test_telemetry_carries_the_gyros_body_rates_in_mrad_s_saturated():
+    fw = Firmware(Params())
+    radio = FakeRadio([])
+    ep = RadioEndpoint(radio, FakeNvs({KEY_NVS_KEY: KEY_BYTES}), Params())
+    fw.sensors.p, fw.sensors.q, fw.sensors.r = Q(1.2345), Q(-0.0005), Q(40.0)  # 40 rad/s
+    ep.update(1_000_000, fw)
+    [tlm] = [verify(d, KEY).packet.payload for _, d in radio.take() if d[3] == TELEMETRY]
+    p, q = (_round_half_up(F(Q(x)) * 1000) for x in (1.2345, -0.0005))
+    assert (tlm.p_mrad_s, tlm.q_mrad_s, tlm.r_mrad_s) == (p, q, 32767)  # 40 rad/s saturates
+    assert (p, q) == (1234, -1)  # 1.2345 rad/s is 1.23448 in Q16
+
+
 def test_an_uploaded_mission_is_flown_and_its_progress_is_in_the_telemetry():
     rig = Rig()
     legs = [(0, 0, -1500), (0, 0, -2000)]  # the rig's plant moves vertically only

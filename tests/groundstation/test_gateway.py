@@ -103,6 +103,7 @@ class FakeDrone:
                 north_mm=north, east_mm=east, down_mm=down, vn_mm_s=SPEED_MM_S, ve_mm_s=0,
                 vd_mm_s=0, roll_cdeg=0, pitch_cdeg=-150, yaw_cdeg=1000 * self.id, health=0,
                 rssi_dbm=-50, link_quality=100, ground_age_ms=100, uptime_ms=up,
+                p_mrad_s=100 * self.id, q_mrad_s=-250, r_mrad_s=-1_234,
             )
         )  # fmt: skip
 
@@ -635,6 +636,8 @@ def test_every_drone_is_its_own_mavlink_system_and_moves(tmp_path):
         att = next(m for m in msgs if m.get_type() == "ATTITUDE")
         assert att.yaw == pytest.approx(math.radians(10 * drone.id), abs=1e-6)
         assert att.pitch == pytest.approx(math.radians(-1.5), abs=1e-6) and att.roll == 0
+        assert (att.rollspeed, att.pitchspeed, att.yawspeed) == (
+            pytest.approx(0.1 * drone.id), pytest.approx(-0.25), pytest.approx(-1.234))  # fmt: skip
         status = next(m for m in msgs if m.get_type() == "SYS_STATUS")
         assert status.voltage_battery == 11_000 + drone.id
         assert status.battery_remaining == (-1 if drone.battery_percent == 255 else 80)

@@ -133,17 +133,18 @@ def test_hand_built_takeoff_packet():
 def test_hand_built_telemetry_payload_layout():
     t = telemetry()
     expected = struct.pack(
-        "<4BH6i3hIbBHI2B",
+        "<4BH6i3hIbBHI2B3h",
         3, 3, 14, 76, 7650,
         12_345, -6_789, -2_000, 250, -100, 5,
         -150, 320, 9_000,
         0, -61, 97, 120, 81_000,
         0, 0,  # no mission uploaded
+        0, 0, 0,  # not rotating
     )  # fmt: skip
     assert t.to_bytes() == expected
-    assert len(expected) == 50
-    flying = telemetry(mission_item=2, mission_count=5)
-    assert flying.to_bytes()[48:] == bytes([2, 5])
+    assert len(expected) == 56
+    flying = telemetry(mission_item=2, mission_count=5, p_mrad_s=-1_500, r_mrad_s=32_767)
+    assert flying.to_bytes()[48:] == bytes([2, 5]) + struct.pack("<3h", -1_500, 0, 32_767)
     with pytest.raises(ValueError, match="mission_count"):
         telemetry(mission_count=fleet.MISSION_MAX_ITEMS + 1)
 
@@ -221,7 +222,7 @@ def test_largest_packet_fits_espnow_with_margin():
     assert len(largest) == 26 + 9 + 4 + 16 * 12 + 16 == 247  # a full MISSION_UPLOAD
     assert ESP_NOW_MAX_DATA_LEN - len(largest) == 3
     telemetry_packet = encode_packet(KEY, telemetry(), src=1, dst=0, seq=make_seq(1, 1))
-    assert len(telemetry_packet) == 26 + 50 + 16 == 92
+    assert len(telemetry_packet) == 26 + 56 + 16 == 98
     assert fleet.MAX_PACKET_LEN == ESP_NOW_MAX_DATA_LEN == 250
 
 
@@ -253,6 +254,9 @@ telemetry_st = st.builds(
     uptime_ms=st.integers(0, 2**32 - 1),
     mission_item=u8,
     mission_count=st.integers(0, fleet.MISSION_MAX_ITEMS),
+    p_mrad_s=st.integers(-32768, 32767),
+    q_mrad_s=st.integers(-32768, 32767),
+    r_mrad_s=st.integers(-32768, 32767),
 )
 heartbeat_st = st.builds(
     Heartbeat,
