@@ -107,20 +107,26 @@ def round_trips(rounds: int, loss: float, *, service: bool = False) -> tuple[lis
     return rtts, waits
 
 
-def hover_rtf(drones: int, seconds: float = 4.0) -> float:
-    # no ground station here: the link-loss failsafe holds each drone where it is (still
-    # flying, which is what is measured) and would land it only after the hold
+def hovering_fleet(drones: int) -> FleetSil:
+    """An unpaced fleet SIL with every drone flown up and hovering (the caller closes it).
+    No ground station: the link-loss failsafe holds each drone where it is (still flying,
+    which is what is measured) and would land it only after the hold."""
     sim = FleetSil(FleetConfig(drones=drones, seed=2, serial="tcp-listen://127.0.0.1:0",
                                key=KEY, realtime=False,
                                overrides={"cmd.link_loss_land_ms": 600_000}))  # fmt: skip
+    sim.run(2.0)  # the sensors start (baro reference, GNSS handshake and fix)
+    for d in sim.drones:  # straight to each commander: the radio is not what is measured
+        d.firmware.commander.arm()
+    sim.run(0.2)
+    for d in sim.drones:
+        d.firmware.commander.takeoff(2.0)
+    sim.run(5.0)  # climbing to 2 m
+    return sim
+
+
+def hover_rtf(drones: int, seconds: float = 4.0) -> float:
+    sim = hovering_fleet(drones)
     try:
-        sim.run(2.0)  # the sensors start (baro reference, GNSS handshake and fix)
-        for d in sim.drones:  # straight to each commander: the radio is not what is measured
-            d.firmware.commander.arm()
-        sim.run(0.2)
-        for d in sim.drones:
-            d.firmware.commander.takeoff(2.0)
-        sim.run(5.0)  # climbing to 2 m
         t0 = time.perf_counter()
         sim.run(seconds)
         wall = time.perf_counter() - t0
@@ -137,21 +143,13 @@ STAGES = ("plant truth", "virtual chips", "firmware", "virtual F411", "plant ste
 
 def stage_costs(drones: int = 4, ticks: int = 5000) -> dict[str, float]:
     """µs per hovering drone tick of each stage of ``DroneSim.tick`` (and the air and relay,
-    per drone), the drones flown up as in :func:`hover_rtf`, unpaced."""
-    sim = FleetSil(FleetConfig(drones=drones, seed=2, serial="tcp-listen://127.0.0.1:0",
-                               key=KEY, realtime=False,
-                               overrides={"cmd.link_loss_land_ms": 600_000}))  # fmt: skip
+    per drone), unpaced. The loop below is ``FleetSil.step`` and ``DroneSim.tick`` written
+    out with clocks between the stages: keep it in step with them."""
+    sim = hovering_fleet(drones)
     clock = time.perf_counter_ns
     spent = dict.fromkeys((*STAGES, "air and relay"), 0)
     try:
-        sim.run(2.0)
-        for d in sim.drones:
-            d.firmware.commander.arm()
-        sim.run(0.2)
-        for d in sim.drones:
-            d.firmware.commander.takeoff(2.0)
-        sim.run(5.0)
-        for _ in range(ticks):  # FleetSil.step and DroneSim.tick, timed stage by stage
+        for _ in range(ticks):
             now = sim.ticks * TICK_US
             sim.clock.set(now)
             t0 = clock()

@@ -69,6 +69,12 @@ _MODE_MISSION = 8  # protocol.fleet.MODE_NAMES
 _RELATIVE = frozenset({mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                        mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})  # fmt: skip
 _MSL = frozenset({mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_FRAME_GLOBAL_INT})
+_LOCAL = mavlink2.MAV_FRAME_LOCAL_NED
+_LOCAL_INT = 1e-4  # MISSION_ITEM_INT x, y in a local frame: metres × 10⁴
+_FLOAT_FRAME = {  # the frames of a MISSION_ITEM (degrees) for those of a MISSION_ITEM_INT
+    mavlink2.MAV_FRAME_GLOBAL_INT: mavlink2.MAV_FRAME_GLOBAL,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+}
 
 
 class MissionError(ValueError):
@@ -96,14 +102,6 @@ class Item:
         if msg.get_type() == "MISSION_ITEM_INT":  # degrees × 10⁷, or local metres × 10⁴
             scale = _LOCAL_INT if msg.frame == _LOCAL else 1e-7
         return cls(msg.seq, msg.frame, msg.command, msg.x * scale, msg.y * scale, float(msg.z))
-
-
-_LOCAL = mavlink2.MAV_FRAME_LOCAL_NED
-_LOCAL_INT = 1e-4  # MISSION_ITEM_INT x, y in a local frame: metres × 10⁴
-_FLOAT_FRAME = {  # the frames of a MISSION_ITEM (degrees) for those of a MISSION_ITEM_INT
-    mavlink2.MAV_FRAME_GLOBAL_INT: mavlink2.MAV_FRAME_GLOBAL,
-    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-}
 
 
 def _point(item: Item, home: tuple[float, float, float] | None) -> tuple[float, float, float]:

@@ -102,12 +102,16 @@ class FakeDrone:
             result, detail = fp.STALE_COMMAND, fp.STALE_DETAIL[fresh]
         elif cmd.command in self.refuse:
             result, detail = self.refuse[cmd.command]
-        elif cmd.command in (fp.TAKEOFF, fp.GOTO) and self.mode == 0:
+        elif cmd.command in (fp.TAKEOFF, fp.GOTO, fp.MISSION_START) and self.mode == 0:
             result, detail = fp.NOT_ARMED, 0  # as the commander: arm first
+        elif cmd.command == fp.MISSION_START and self.mode in (1, 9):
+            result, detail = fp.NOT_FLYING, 0  # as the commander: a mission starts in the air
         else:
             result, detail = fp.ACCEPTED, 0
             self.executed.append(cmd)
-            self.mode = {fp.TAKEOFF: 3, fp.LAND: 5, fp.ABORT: 6, fp.GOTO: 4}.get(cmd.command, 1)
+            if cmd.command not in (fp.MISSION_UPLOAD, fp.PING):  # stored / answered only
+                self.mode = {fp.TAKEOFF: 3, fp.LAND: 5, fp.ABORT: 6, fp.GOTO: 4,
+                             fp.MISSION_START: 8}.get(cmd.command, 1)  # fmt: skip
         if result != fp.STALE_COMMAND:
             self.answered.setdefault(identity, (result, detail))
         ack = fp.Ack(command_seq=p.seq, command=cmd.command, result=result, detail=detail)

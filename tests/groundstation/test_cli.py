@@ -147,12 +147,15 @@ def test_send_mission_and_start_carry_the_waypoints_in_millimetres(
         mission = ["send", "mission", "--wp", "5,0,-2", "--wp=-1.5,2.25,-3", "--speed", "1.5",
                    "--land", *base]  # fmt: skip
         assert cli.main(mission) == 0
+        assert drone.mode == 1  # stored on the ground, not flown
+        assert cli.main(["send", "start", *base]) == 1  # NOT_FLYING: take off first
+        assert cli.main(["send", "takeoff", *base]) == 0
         assert cli.main(["send", "start", "--from", "2", *base]) == 0
         assert cli.main(["send", "start", *base]) == 0
         assert cli.main(["send", "mission", *base]) == 0  # no --wp: clears
     out, _ = capsys.readouterr()
-    assert out.count("drone 1: ACCEPTED") == 4
-    upload, start_2, resume, clear = drone.executed
+    assert out.count("drone 1: ACCEPTED") == 5 and out.count("drone 1: refused: NOT_FLYING") == 1
+    upload, _takeoff, start_2, resume, clear = drone.executed
     assert upload == fp.Command.mission_upload(
         [(5000, 0, -2000), (-1500, 2250, -3000)], 1500, fp.MISSION_END_LAND
     )

@@ -236,7 +236,9 @@ def test_history_completion_errors_and_a_stale_drone(tmp_path, key_file, fake_dr
                 # status: one line per drone in the pane
                 await enter_line(pilot, app, "status")
                 assert any(
-                    t.startswith("drone 2: ARMED, alt 0.00 m, NED 2.00 / -0.50 / 0.00")
+                    t.startswith(
+                        "drone 2: HOLD, alt 2.00 m, NED 2.00 / -0.50 / -2.00"
+                    )  # PING kept it flying
                     for _, t in app.messages
                 )
 
