@@ -217,11 +217,11 @@ def plant_studies(quick: bool) -> dict[str, Any]:
     speeds = [2.0, 5.0] if quick else [2.0 + 0.5 * k for k in range(7)]
     fit = fit_contact(EXPERIMENT_COR, speeds, compare=() if quick else (0.5, 0.6))
     stiff = []
+    cases = [(2.0, 0.0)] if quick else [(2.0, 0.0), (4.5, 0.0), (4.5, -4.0)]
     for cs in ("calibrated", "thesis"):
-        for v in (2.0,) if quick else (2.0, 4.5):
-            stiff.append(
-                (cs, v, closed_loop_impact(v, cs, "rk4"), closed_loop_impact(v, cs, "radau"))
-            )
+        for v, pitch in cases:
+            a, b = (closed_loop_impact(v, cs, i, pitch_deg=pitch) for i in ("rk4", "radau"))
+            stiff.append((cs, v, pitch, a, b))
     attitudes = (
         [(0.0, -19.4, 20.0)]
         if quick
@@ -592,7 +592,9 @@ def build_page(
     add("## RK4 at 1 kHz against a stiff variable-step solver (the thesis's ode15s)")
     add("")
     add(
-        "`sim_bridge.studies.stiff.closed_loop_impact`: a level drone 5 cm before the touch, "
+        "`sim_bridge.studies.stiff.closed_loop_impact`: a drone 5 cm before the touch, level "
+        "or held 4° nose down (the SIL's approach, where the thrust holds the bumpers on the "
+        "wall and their friction sticks), "
         "an attitude PD loop at 1 kHz and an altitude loop at 50 Hz on the true state, each "
         "command held through its tick (zero-order hold); once with the plant's RK4 (1 kHz, "
         "substeps while touching), once with every tick solved by Radau (rtol 1e-9). "
@@ -601,11 +603,12 @@ def build_page(
     )
     add("")
     rows = []
-    for cs, v, a, b in studies["stiff"]:
+    for cs, v, pitch, a, b in studies["stiff"]:
         rows.append(
             [
                 cs,
                 f"{v:g}",
+                f"{pitch:g}",
                 f"{a.cor:.5f}",
                 f"{b.cor:.5f}",
                 f"{a.peak_force_n:.2f}",
@@ -620,6 +623,7 @@ def build_page(
         [
             "set",
             "speed (m/s)",
+            "pitch (°)",
             "CoR RK4",
             "CoR Radau",
             "force RK4 (N)",
@@ -630,6 +634,15 @@ def build_page(
             "pen (mm)",
         ],
         rows,
+    )
+    add("")
+    add(
+        "While touching, RK4's substeps cover the contact's fastest rate: the normal force's, "
+        "and while a bumper's contact point sticks on the wall its smoothed friction's "
+        "(μ·N/v_slip on the point's effective mass, up to ~1e5/s); a substep in which a "
+        "second contact begins is cut at the onset (the plant's module docstring). "
+        "Counting the normal force alone put the pitched impacts' peak force 2.8–3.4 % above "
+        "Radau's."
     )
     add("")
     if not quick:
@@ -669,11 +682,7 @@ def build_page(
             + (
                 ""
                 if diffs["peak_contact_force_n"] <= 0.01
-                else " The peak force misses the 1 % the closed loop above keeps. It is sampled "
-                "at tick ends, where the force of a 4.5 m/s impact changes fastest; the "
-                "plant's docstring names the one case its RK4 resolves only to first order, "
-                "a second bumper touching while another already does, which the flown "
-                "approach's small yaw makes likely. That cause is not verified here."
+                else " The peak force misses the 1 % the issue asks for."
             )
         )
         add("")

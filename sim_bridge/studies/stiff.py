@@ -44,15 +44,18 @@ class ImpactFigures:
     max_penetration_m: float
 
 
-def _controller(plant: Plant, base: float) -> tuple[float, float, float, float]:
-    """Attitude PD (about 30 rad/s, ζ ≈ 0.8) around ``base`` per motor (eq. 3.11's order:
-    front-left, front-right, rear-right, rear-left)."""
+def _controller(
+    plant: Plant, base: float, pitch_sp: float = 0.0, yaw_sp: float = 0.0
+) -> tuple[float, float, float, float]:
+    """Attitude PD (about 30 rad/s, ζ ≈ 0.8) to level roll and the pitch and yaw set points
+    (rad) around ``base`` per motor (eq. 3.11's order: front-left, front-right, rear-right,
+    rear-left)."""
     phi, theta, psi = plant.attitude()
     p, q, r = plant.body_rates()
     kp, kd = 0.74, 0.04
     roll = -(kp * phi + kd * p)
-    pitch = -(kp * theta + kd * q)
-    yaw = -(0.3 * psi + 0.03 * r)
+    pitch = -(kp * (theta - pitch_sp) + kd * q)
+    yaw = -(0.3 * (psi - yaw_sp) + 0.03 * r)
     m = (
         base + roll + pitch + yaw,
         base - roll + pitch - yaw,
@@ -68,15 +71,21 @@ def closed_loop_impact(
     integrator: str = "rk4",
     model: str = "rigid",
     seconds: float = 0.25,
+    pitch_deg: float = 0.0,
+    yaw_deg: float = 0.0,
 ) -> ImpactFigures:
-    """Fly a level drone at ``speed`` m/s into the wall from 5 cm before the touch and
-    measure its first contact (``ImpactFigures``), with ``integrator`` ("rk4", "radau",
-    "bdf") and the plant ``model``."""
+    """Fly a drone at ``speed`` m/s into the wall from 5 cm before the touch and measure its
+    first contact (``ImpactFigures``), with ``integrator`` ("rk4", "radau", "bdf") and the
+    plant ``model``. Level by default; ``pitch_deg`` and ``yaw_deg`` set the attitude the
+    controller holds (the SIL's approach: a few degrees nose down, a small yaw, so one
+    bumper touches before the other and the contact points stick on the wall)."""
     params = PlantParams(model=model, integrator=integrator)
     contact = ContactModel([Plane(1.0, 0.0, 0.0, -WALL_X_M)], CONTACT_SETS[contact_set])
     reach = params.arm + contact.params.bumper_radius
     x0 = WALL_X_M - reach - 0.05
-    plant = Plant(params, contact=contact, state=[0.0] * 6 + [x0, speed, 0.0, 0.0, -ALT_M, 0.0])
+    pitch_sp, yaw_sp = math.radians(pitch_deg), math.radians(yaw_deg)
+    state = [0.0, 0.0, pitch_sp, 0.0, yaw_sp, 0.0, x0, speed, 0.0, 0.0, -ALT_M, 0.0]
+    plant = Plant(params, contact=contact, state=state)
     hover = params.hover_pwm
     base = hover
     touch_x = WALL_X_M - reach
@@ -87,7 +96,7 @@ def closed_loop_impact(
         if k % ALT_EVERY == 0:
             z, vz = plant.position()[2], plant.velocity()[2]
             base = hover + 0.05 * (z + ALT_M) + 0.02 * vz
-        plant.step(_controller(plant, base), TICK_S)
+        plant.step(_controller(plant, base, pitch_sp, yaw_sp), TICK_S)
         x, v = plant.position()[0], plant.velocity()[0]
         t = plant.t
         if t_in is None and x >= touch_x:

@@ -382,6 +382,9 @@ class BumperContact(NamedTuple):
     point_ned: Vec3  # P_a, where it acts
     normal_ned: Vec3  # unit normal out of the obstacle, towards the drone
     housing_force_n: float = 0.0  # of normal_force_n, the housing contact's (past ρ)
+    # largest slope of the smoothed friction, |∂F_t/∂v_t| = μ·N/√(|v_t|² + v_slip²) (N·s/m):
+    # μ·N/v_slip while the contact point sticks, μ·N/|v_t| while it slides (0: no such law)
+    friction_slope_n_s_per_m: float = 0.0
 
 
 class ContactModel:
@@ -486,6 +489,26 @@ class ContactModel:
         no contact memory (a cheap test before :meth:`wrench`)."""
         return self._mem_live or self._near(x, y, z) is not None
 
+    def touch_key(self, pos: Sequence[float], rot_rows: Rows) -> int:
+        """Which contacts touch at this pose, as bits: bit 2·(k·nb + i) for bumper i on
+        obstacle k (penetration > 0), the next bit for its housing contact (penetration past
+        the bumper radius). A plant that sees a bit appear inside a step knows a force began
+        there that can jump (the damping term starts at D·δ̇) and can refine the step."""
+        near = self._near(pos[0], pos[1], pos[2])
+        if near is None:
+            return 0
+        hits, ground = self._hits(pos[0], pos[1], pos[2], rot_rows, near)
+        nb = len(self.bumpers)
+        key = 0
+        for k, i, *_rest, h in hits:
+            bit = 2 * (k * nb + i)
+            key |= 1 << bit
+            if h < 0.0 and self._housing is not None:
+                key |= 2 << bit
+        for k, i, *_rest in ground:
+            key |= 1 << (2 * (k * nb + i))
+        return key
+
     def wrench(
         self,
         pos: Sequence[float],
@@ -546,14 +569,15 @@ class ContactModel:
 
     # ------------------------------------------------------------------ equations (eq. 3.10–3.28)
 
-    def _equations(self, pos, vel, rot_rows, omega_body, near, record):
-        x, y, z = pos
+    def _hits(self, x, y, z, rot_rows, near):
+        """The bumpers that touch the ``near`` obstacles from a CoG at (x, y, z): (obstacle,
+        bumper, arm to the centre (NED), outward normal, h) for planes and boxes, and
+        (obstacle, bumper, arm, h) for the ground, whose normal is (0, 0, −1)."""
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot_rows
         rho = self.params.bumper_radius
         obs, bumpers = self._obs, self.bumpers
-        # first the hits: (obstacle, bumper, arm to the centre (NED), outward normal, h)
         hits = []
-        ground = []  # ground hits: (obstacle, bumper, arm, h); normal (0, 0, −1)
+        ground = []
         for k in near:
             kind, ob = obs[k][0], obs[k][1]
             if kind == 2:
@@ -588,6 +612,14 @@ class ContactModel:
                         ay = r10 * bx + r11 * by + r12 * bz
                         az = r20 * bx + r21 * by + r22 * bz
                         hits.append((k, i, ax, ay, az, ux, uy, uz, h))
+        return hits, ground
+
+    def _equations(self, pos, vel, rot_rows, omega_body, near, record):
+        x, y, z = pos
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot_rows
+        rho = self.params.bumper_radius
+        obs = self._obs
+        hits, ground = self._hits(x, y, z, rot_rows, near)
         if not hits and not ground:
             return _NO_CONTACT
         vx, vy, vz = vel
@@ -617,7 +649,7 @@ class ContactModel:
                 if housing < 0.0:
                     housing = 0.0
             if normal <= 0.0 and housing <= 0.0:
-                bfx = bfy = bfz = 0.0
+                bfx = bfy = bfz = scale = 0.0
             else:
                 tx, ty, tz = cvx - vn * ux, cvy - vn * uy, cvz - vn * uz
                 grip = mu * normal + (hmu * housing if housing > 0.0 else 0.0)
@@ -636,7 +668,16 @@ class ContactModel:
                 point = (x + px, y + py, z + pz)
                 record.append(
                     BumperContact(
-                        k, i, delta, -vn, normal, (bfx, bfy, bfz), point, (ux, uy, uz), housing
+                        k,
+                        i,
+                        delta,
+                        -vn,
+                        normal,
+                        (bfx, bfy, bfz),
+                        point,
+                        (ux, uy, uz),
+                        housing,
+                        scale,
                     )
                 )
         # the ground: the same law written out for u = (0, 0, −1) (it runs all the time
@@ -651,7 +692,7 @@ class ContactModel:
             normal = kk * delta**nn + dd * cvz
             if normal <= 0.0:
                 normal = 0.0
-                bfx = bfy = bfz = 0.0
+                bfx = bfy = bfz = scale = 0.0
             else:
                 scale = mu * normal / math.sqrt(cvx * cvx + cvy * cvy + vs * vs)
                 bfx = -scale * cvx
@@ -665,7 +706,9 @@ class ContactModel:
                 mz += ax * bfy - ay * bfx
             if record is not None:
                 point = (x + ax, y + ay, z + pz)
-                record.append(BumperContact(k, i, delta, cvz, normal, (bfx, bfy, bfz), point, _UP))
+                record.append(
+                    BumperContact(k, i, delta, cvz, normal, (bfx, bfy, bfz), point, _UP, 0.0, scale)
+                )
         # Rᵀ·M: the moment in the body frame
         return (
             (fx, fy, fz),

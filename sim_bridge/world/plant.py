@@ -119,24 +119,37 @@ Integration
 ``step(pwm, dt)``: classic RK4 (written in its Runge–Kutta–Nyström form, the same method),
 one step per tick while nothing touches: four plain-float derivative evaluations, then one
 check of the end state (ground points, the contact model's broad phase). While a contact is
-active the tick is split into n equal substeps with every force evaluated at every stage,
-n = ⌈dt·λ/H⌉, H = ``substep_lambda_h`` (0.5), λ the contact's fastest rate: the fastest root
-of I·s² + c·s + k of each of its modes, with m_eff the smallest of the mass and the
-inertias over lever² it acts on. For the gear (vertical, tangential, roll, pitch and yaw
-modes, exact for this geometry) λ ≈ 360/s: one substep at 1 kHz. For the contact model λ is
-an upper bound from its parameters (four bumpers at once, stiffness n·K·ρ^(n−1) at a
-penetration of one bumper radius): table 4.6 gives λ ≈ 1600/s, 4 substeps; the D = 3 set
-≈ 570/s, 2 substeps. RK4 is stable to |λh| ≈ 2.8 and its error per step is ~(λh)⁵/120, so
-λh ≤ 0.5 on an upper bound keeps the contact well resolved (``contact_substeps`` fixes the
+active the tick is split into n equal substeps with every force evaluated at every stage, n
+= ⌈dt·λ/H⌉, H = ``substep_lambda_h`` (0.5), λ the contact's fastest rate: the fastest root
+of I·s² + c·s + k of each of its modes, with m_eff the smallest of the mass and the inertias
+over lever² it acts on. For the gear (vertical, tangential, roll, pitch and yaw modes, exact
+for this geometry) λ ≈ 360/s: one substep at 1 kHz. For the contact model λ is an upper
+bound from its parameters (four bumpers at once, stiffness n·K·ρ^(n−1) at a penetration of
+one bumper radius): table 4.6 alone gives λ ≈ 1600/s, 4 substeps, the calibrated set ≈
+570/s, 2 substeps; the housing contact behind the bumpers (K_h = 1e5 N/m) raises either to ≈
+4700/s, 10 substeps. RK4 is stable to |λh| ≈ 2.8 and its error per step is ~(λh)⁵/120, so λh
+≤ 0.5 on an upper bound keeps the contact well resolved (``contact_substeps`` fixes the
 count instead). The force can jump when a contact begins (the damping term starts at D·δ̇),
 and RK4 is only first order across a jump, so a tick that starts free and ends touching is
 redone: the onset is found by bisection on the contact-free trajectory (to dt/2¹²), the
-plant steps freely to just after it and takes the rest of the tick in substeps. A head-on
-wall impact then agrees with the solve_ivp reference to ~1e-4 in penetration, duration and
-rebound speed. What remains first order is a second bumper touching while another already
-does (a yawed impact): ~0.3 % there. Friction that is smoothed below a slip speed is far
-stiffer than the normal force and not part of λ; RK4 cannot follow that slope, but the
-saturation at μ·N bounds it, and its effect was ~0.1 % in the same comparison.
+plant steps freely to just after it and takes the rest of the tick in substeps. The same
+holds inside a contact: a substep in which another contact begins (a second bumper, the
+housing behind a bumper, a foot: a new bit of the state's ``_touch_key``) is cut at that
+onset by bisection, and the rest of the tick is planned again from there. A head-on wall
+impact then agrees with the solve_ivp reference to ~1e-4 in penetration, duration and
+rebound speed.
+
+Friction smoothed below a slip speed is a further, state-dependent rate: while a contact
+point sticks (|v_t| ≲ v_slip) the friction's slope μ·N/v_slip on the point's effective mass
+(1/m + r²/I_min) is far faster than the normal force (table 4.6 at 4.5 m/s with two bumpers
+on the wall: ~1e5/s, against λ ≈ 4700/s). RK4 cannot follow a mode past |λh| ≈ 2.8, and
+short of it damps the mode too little: the vertical friction on a wall then chatters
+towards ±μ·N (at table 4.6, 4.5 m/s, the peak force came out 3.5 % high and the pitch rate
+after the impact twice Radau's). So the substep count also covers that rate, from each
+bumper's ``friction_slope_n_s_per_m`` at the tick's start (and again after an onset), to
+λ·h ≤ ``friction_lambda_h`` (1.0: RK4's damping of the mode is then within 2 % of exact,
+and the impact's forces within 0.02 N of Radau's); ``max_substeps`` (64) bounds it, at
+λh ≈ 1.6 in the case above. Sliding contacts (|v_t| ≫ v_slip) cost nothing extra.
 
 A drone resting on the ground with nothing changing (same command and inputs, state
 unchanged by the last tick to 1e-13, memoryless contact) sleeps: the next ticks only
@@ -237,6 +250,8 @@ class PlantParams:
     gear_friction: float = 0.5  # Coulomb μ of a gear foot or bumper on the ground
     # -- integration ---------------------------------------------------------------------------
     substep_lambda_h: float = 0.5  # target λ·h of a substep while a contact is active
+    # target λ·h for the smoothed friction's rate (an overdamped mode; module docstring)
+    friction_lambda_h: float = 1.0
     contact_substeps: int = 0  # fixed substep count for the contact model; 0 = automatic
     max_substeps: int = 64
     # -- battery and power (§2.3.7) -------------------------------------------------------------
@@ -253,6 +268,7 @@ class PlantParams:
         positive = (
             "mass", "ixx", "iyy", "izz", "arm", "k_t", "gravity", "pwm_to_rad_s",
             "gear_height_m", "bumper_radius_m", "gear_stiffness_n_per_m", "substep_lambda_h",
+            "friction_lambda_h",
             "battery_capacity_mah", "prop_diameter_m", "air_density_kg_m3",
             "powertrain_efficiency", "battery_cells", "max_substeps",
         )  # fmt: skip
@@ -442,6 +458,7 @@ class Plant:
         self._free_key: list[float] | None = None  # a state known to touch nothing
         # a contact model's cheap "nothing within reach" test, if it has one
         self._may_touch = getattr(contact, "may_touch", None)
+        self._contact_key = getattr(contact, "touch_key", None)
         self._end_terms: tuple[float, ...] = ()  # _u_terms of the motor state _free_rk4 ended in
         # (φ, θ, ψ, their sines and cosines) of the last state _evaluate_free saw, the float
         # objects themselves: the first RK4 stage from that state takes them
@@ -537,16 +554,37 @@ class Plant:
             rate = max(rate, _mode_rate(4.0 * k_eff, 4.0 * d, 1.0 / w))
         return rate if rate > 0.0 else 8.0 * p.substep_lambda_h / 1e-3  # unknown: 8 per ms
 
-    def substeps(self, dt: float, obstacle: bool = True) -> int:
-        """Substeps of a tick of ``dt`` s while a contact is active (module docstring)."""
+    def substeps(self, dt: float, obstacle: bool = True, state: Any = None) -> int:
+        """Substeps of a tick of ``dt`` s from ``state`` (the current one by default) while a
+        contact is active (module docstring)."""
         p = self.params
         lam = self._lambda_ground if p.ground else 0.0
+        n_friction = 0
         if obstacle and self.contact is not None:
             if p.contact_substeps:
                 return max(p.contact_substeps, math.ceil(dt * lam / p.substep_lambda_h), 1)
             lam = max(lam, self._lambda_contact)
-        n = math.ceil(dt * lam / p.substep_lambda_h)
+            n_friction = math.ceil(dt * self._friction_rate(state) / p.friction_lambda_h)
+        n = max(math.ceil(dt * lam / p.substep_lambda_h), n_friction)
         return min(max(n, 1), p.max_substeps)
+
+    def _friction_rate(self, state: Any = None) -> float:
+        """Rate (1/s) of the contact model's smoothed friction at ``state``, an upper
+        bound: Σ over the touching bumpers of its slope (``friction_slope_n_s_per_m``) over
+        the contact point's effective mass, 1/m + r²/I_min with r its lever from the CoG."""
+        if self._details is None:
+            return 0.0
+        pos, vel, rows, w = self._pose(self._state() if state is None else state)
+        p = self.params
+        inv_m, inv_i = 1.0 / p.mass, 1.0 / min(p.ixx, p.iyy, p.izz)
+        rate = 0.0
+        for b in self._details(pos, vel, rows, w):
+            slope = getattr(b, "friction_slope_n_s_per_m", 0.0)
+            if slope > 0.0:
+                lx, ly, lz = (b.point_ned[0] - pos[0], b.point_ned[1] - pos[1],
+                              b.point_ned[2] - pos[2])  # fmt: skip
+                rate += slope * (inv_m + (lx * lx + ly * ly + lz * lz) * inv_i)
+        return rate
 
     # -- stepping ----------------------------------------------------------------------------
 
@@ -898,65 +936,120 @@ class Plant:
         self.t = t0 + dt
 
     def _advance_contact(self, u: tuple[float, ...], dt: float, n: int) -> None:
-        """``n`` RK4 substeps of dt/n with every force evaluated."""
-        h = dt / n
+        """``n`` RK4 substeps of dt/n with every force evaluated. A substep in which a
+        contact begins (a bit of ``_touch_key`` appears: a second bumper, the housing, a
+        foot) is cut at the onset, found by bisection to its length/2^12, as
+        ``_enter_contact`` cuts the tick (the force can jump there, and RK4 is only first
+        order across a jump); the rest of the tick is then planned again from that state."""
+        y = self._state()
+        m = self._m
+        substep, touch_key = self._contact_rk4, self._touch_key
+        key = touch_key(y)
+        any_active = obstacle = False
+        pieces = onsets = 0
+        left, h = dt, dt / n
+        while n > 0:
+            part = h if n > 1 else left
+            y1, m1, obs, gnd = substep(u, y, m, part)
+            key1 = touch_key(y1)
+            if key1 & ~key and onsets < _MAX_ONSETS:
+                onsets += 1
+                lo, hi = 0.0, 1.0  # the new contact is off at lo, on at hi
+                for _ in range(12):
+                    mid = 0.5 * (lo + hi)
+                    if touch_key(substep(u, y, m, mid * part)[0]) & ~key:
+                        hi = mid
+                    else:
+                        lo = mid
+                if hi < 1.0:
+                    part *= hi
+                    y1, m1, obs, gnd = substep(u, y, m, part)
+                    key1 = touch_key(y1)
+                    n = self.substeps(left - part, True, y1) + 1  # replanned, this piece too
+                    h = (left - part) / (n - 1)
+            any_active = any_active or obs or gnd
+            obstacle = obstacle or obs
+            self._after_substep(y1, part)
+            pieces += 1
+            y, m, key = y1, m1, key1
+            left -= part
+            n -= 1
+        self._put_state(y)
+        self._m = m
+        self.t += dt
+        self._active = any_active
+        self._obstacle = obstacle
+        self.substeps_taken += pieces
+
+    def _put_state(self, x: list[float]) -> None:
+        """Replace the model's state with ``x`` (``_state``'s layout)."""
+        self.x = x
+
+    def _pose(self, x: Sequence[float]) -> tuple[Vec3, Vec3, Any, Vec3]:
+        """Position, velocity (NED), R's rows and the body rates of state ``x``."""
+        rows, w = _rotation_and_rates(x)
+        return (x[6], x[8], x[10]), (x[7], x[9], x[11]), rows, w
+
+    def _touch_key(self, x: Sequence[float]) -> int:
+        """Which contacts touch at state ``x``, as bits: one per ground point, then
+        ``ContactModel.touch_key``'s (none for a contact model without it)."""
+        (X, Y, Z), _, rows, _ = self._pose(x)
+        p = self.params
+        key = 0
+        if p.ground and Z + self._reach > p.ground_z_m:
+            r20, r21, r22 = rows[2]
+            depth0 = Z - p.ground_z_m
+            for i, (bx, by, bz, ez) in enumerate(self._points):
+                if depth0 + r20 * bx + r21 * by + r22 * bz + ez > 0.0:
+                    key |= 1 << i
+        if self._contact_key is not None:
+            key |= self._contact_key((X, Y, Z), rows) << len(self._points)
+        return key
+
+    def _contact_rk4(self, u: tuple[float, ...], x: list[float], m: list[float], h: float):
+        """One RK4 step of ``h`` with every force evaluated: the end state, the motor state
+        and whether the contact model and the ground acted."""
         hh = 0.5 * h
         q4 = 0.25 * h * h
         q2 = 0.5 * h * h
         q6 = h * h / 6.0
         h6 = h / 6.0
         ev = self._evaluate
-        any_active = False
-        obstacle = False
-        x = self.x
-        m = self._m
-        for _ in range(n):
-            s1, s2, s4, m_end = self._motor_inputs(u, m, h)
-            ph, dph, th, dth, ps, dps, X, vx, Y, vy, Z, vz = x
-            A = ev(s1, x)
-            B = ev(s2, (
-                ph + hh * dph, dph + hh * A[0], th + hh * dth, dth + hh * A[1],
-                ps + hh * dps, dps + hh * A[2], X + hh * vx, vx + hh * A[3],
-                Y + hh * vy, vy + hh * A[4], Z + hh * vz, vz + hh * A[5],
-            ))  # fmt: skip
-            C = ev(s2, (
-                ph + hh * dph + q4 * A[0], dph + hh * B[0], th + hh * dth + q4 * A[1],
-                dth + hh * B[1], ps + hh * dps + q4 * A[2], dps + hh * B[2],
-                X + hh * vx + q4 * A[3], vx + hh * B[3], Y + hh * vy + q4 * A[4],
-                vy + hh * B[4], Z + hh * vz + q4 * A[5], vz + hh * B[5],
-            ))  # fmt: skip
-            D = ev(s4, (
-                ph + h * dph + q2 * B[0], dph + h * C[0], th + h * dth + q2 * B[1],
-                dth + h * C[1], ps + h * dps + q2 * B[2], dps + h * C[2],
-                X + h * vx + q2 * B[3], vx + h * C[3], Y + h * vy + q2 * B[4],
-                vy + h * C[4], Z + h * vz + q2 * B[5], vz + h * C[5],
-            ))  # fmt: skip
-            x = [
-                ph + h * dph + q6 * (A[0] + B[0] + C[0]),
-                dph + h6 * (A[0] + 2.0 * (B[0] + C[0]) + D[0]),
-                th + h * dth + q6 * (A[1] + B[1] + C[1]),
-                dth + h6 * (A[1] + 2.0 * (B[1] + C[1]) + D[1]),
-                ps + h * dps + q6 * (A[2] + B[2] + C[2]),
-                dps + h6 * (A[2] + 2.0 * (B[2] + C[2]) + D[2]),
-                X + h * vx + q6 * (A[3] + B[3] + C[3]),
-                vx + h6 * (A[3] + 2.0 * (B[3] + C[3]) + D[3]),
-                Y + h * vy + q6 * (A[4] + B[4] + C[4]),
-                vy + h6 * (A[4] + 2.0 * (B[4] + C[4]) + D[4]),
-                Z + h * vz + q6 * (A[5] + B[5] + C[5]),
-                vz + h6 * (A[5] + 2.0 * (B[5] + C[5]) + D[5]),
-            ]
-            obs = A[6] or B[6] or C[6] or D[6]
-            gnd = A[7] or B[7] or C[7] or D[7]
-            any_active = any_active or obs or gnd
-            obstacle = obstacle or obs
-            m = m_end
-            self._after_substep(x, h)
-        self.x = x
-        self._m = m
-        self.t += dt
-        self._active = any_active
-        self._obstacle = obstacle
-        self.substeps_taken += n
+        s1, s2, s4, m_end = self._motor_inputs(u, m, h)
+        ph, dph, th, dth, ps, dps, X, vx, Y, vy, Z, vz = x
+        A = ev(s1, x)
+        B = ev(s2, (
+            ph + hh * dph, dph + hh * A[0], th + hh * dth, dth + hh * A[1],
+            ps + hh * dps, dps + hh * A[2], X + hh * vx, vx + hh * A[3],
+            Y + hh * vy, vy + hh * A[4], Z + hh * vz, vz + hh * A[5],
+        ))  # fmt: skip
+        C = ev(s2, (
+            ph + hh * dph + q4 * A[0], dph + hh * B[0], th + hh * dth + q4 * A[1],
+            dth + hh * B[1], ps + hh * dps + q4 * A[2], dps + hh * B[2],
+            X + hh * vx + q4 * A[3], vx + hh * B[3], Y + hh * vy + q4 * A[4],
+            vy + hh * B[4], Z + hh * vz + q4 * A[5], vz + hh * B[5],
+        ))  # fmt: skip
+        D = ev(s4, (
+            ph + h * dph + q2 * B[0], dph + h * C[0], th + h * dth + q2 * B[1],
+            dth + h * C[1], ps + h * dps + q2 * B[2], dps + h * C[2],
+            X + h * vx + q2 * B[3], vx + h * C[3], Y + h * vy + q2 * B[4],
+            vy + h * C[4], Z + h * vz + q2 * B[5], vz + h * C[5],
+        ))  # fmt: skip
+        x1 = [
+            ph + h * dph + q6 * (A[0] + B[0] + C[0]),
+            dph + h6 * (A[0] + 2.0 * (B[0] + C[0]) + D[0]),
+            th + h * dth + q6 * (A[1] + B[1] + C[1]),
+            dth + h6 * (A[1] + 2.0 * (B[1] + C[1]) + D[1]),
+            ps + h * dps + q6 * (A[2] + B[2] + C[2]),
+            dps + h6 * (A[2] + 2.0 * (B[2] + C[2]) + D[2]),
+            X + h * vx + q6 * (A[3] + B[3] + C[3]),
+            vx + h6 * (A[3] + 2.0 * (B[3] + C[3]) + D[3]),
+            Y + h * vy + q6 * (A[4] + B[4] + C[4]),
+            vy + h6 * (A[4] + 2.0 * (B[4] + C[4]) + D[4]),
+            Z + h * vz + q6 * (A[5] + B[5] + C[5]),
+            vz + h6 * (A[5] + 2.0 * (B[5] + C[5]) + D[5]),
+        ]
+        return x1, m_end, A[6] or B[6] or C[6] or D[6], A[7] or B[7] or C[7] or D[7]
 
     def _after_substep(self, x: Sequence[float], h: float) -> None:
         """Move the ground anchors and commit the contact model's memory at an accepted
@@ -1405,6 +1498,9 @@ def _mode_rate(k: float, c: float, inertia: float) -> float:
     if disc > 0.0:
         return (c + math.sqrt(disc)) / (2.0 * inertia)
     return math.sqrt(k / inertia)
+
+
+_MAX_ONSETS = 8  # contact onsets a tick is cut at; later ones are stepped across
 
 
 def _rotation_and_rates(x: Sequence[float]) -> tuple[tuple[tuple[float, ...], ...], Vec3]:

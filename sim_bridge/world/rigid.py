@@ -428,24 +428,18 @@ class RigidPlant(Plant):
         self._commit(h, (y[0], y[1], y[2]), (y[3], y[4], y[5]), (r[0:3], r[3:6], r[6:9]),
                      (y[10], y[11], y[12]))  # fmt: skip
 
-    def _advance_contact(self, u: tuple[float, ...], dt: float, n: int) -> None:
-        h = dt / n
-        y = self._y
-        m = self._m
-        any_active = obstacle = False
-        for _ in range(n):
-            s1, s2, s4, m_end = self._motor_inputs(u, m, h)
-            y, (obs, gnd) = self._rk4(self._deriv, y, s1, s2, s4, h)
-            any_active = any_active or obs or gnd
-            obstacle = obstacle or obs
-            m = m_end
-            self._after_substep(y, h)
+    def _contact_rk4(self, u: tuple[float, ...], y: list[float], m: list[float], h: float):
+        s1, s2, s4, m_end = self._motor_inputs(u, m, h)
+        y1, (obs, gnd) = self._rk4(self._deriv, y, s1, s2, s4, h)
+        return y1, m_end, obs, gnd
+
+    def _put_state(self, y: list[float]) -> None:
         self._y = y
-        self._m = m
-        self.t += dt
-        self._active = any_active
-        self._obstacle = obstacle
-        self.substeps_taken += n
+
+    def _pose(self, y: Sequence[float]) -> tuple[Vec3, Vec3, Any, Vec3]:
+        r = _rows(y[6], y[7], y[8], y[9])
+        rows = (r[0:3], r[3:6], r[6:9])
+        return (y[0], y[1], y[2]), (y[3], y[4], y[5]), rows, (y[10], y[11], y[12])
 
     def _after_substep(self, y: Sequence[float], h: float) -> None:  # type: ignore[override]
         p = self.params

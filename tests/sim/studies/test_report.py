@@ -34,7 +34,7 @@ def test_the_quick_report_writes_the_page_it_prints(tmp_path, capsys):
     # every metric table has rows of numbers, and each number a definition nearby
     assert "**distance to the path**" in page and "**distance to the setpoint**" in page
     assert re.search(r"\| 2 \| \d\.\d{3} \| -?\d\.\d \| 0\.\d{4} \| \d+\.\d \|", page)
-    assert re.search(r"\| calibrated \| 2 \| 0\.\d{5} \| 0\.\d{5} \|", page)
+    assert re.search(r"\| calibrated \| 2 \| 0 \| 0\.\d{5} \| 0\.\d{5} \|", page)
     assert "D = " in page and "rms residual" in page
 
 

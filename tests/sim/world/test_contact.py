@@ -654,6 +654,40 @@ def test_housing_contact_engages_past_the_bumper_radius_and_not_before():
         ContactModel([WALL], housing=3.0)
 
 
+def test_touch_key_names_each_bumper_and_its_housing():
+    # bit 2·(k·4 + i) for bumper i on obstacle k, the next bit for its housing contact
+    model, _ = _head_on(0.01)
+    pos = (10.0 - 0.08 - RHO + 0.01, 0.0, -2.0)
+    assert model.touch_key(pos, LEVEL) == 0b0101  # m1 and m2, the front pair
+    past = (pos[0] - 0.01 + RHO + 1e-3, 0.0, -2.0)
+    assert model.touch_key(past, LEVEL) == 0b1111  # both past ρ: the housing touches too
+    no_housing = ContactModel([WALL], "thesis", housing=None)
+    assert no_housing.touch_key(past, LEVEL) == 0b0101
+    # yawed 10° to the right, m1 (front-left) leads: only it touches 1 mm in
+    yawed = rotation_body_to_ned(0.0, 0.0, math.radians(10.0))
+    lead = 0.08 * (math.cos(math.radians(10.0)) + math.sin(math.radians(10.0))) + RHO
+    assert model.touch_key((10.0 - lead + 1e-3, 0.0, -2.0), yawed) == 0b0001
+    assert model.touch_key((9.0, 0.0, -2.0), LEVEL) == 0  # nothing within reach
+    # a second obstacle, the ground at z = 0, touched by all four bumpers: bits 8, 10, 12, 14
+    two = ContactModel([WALL, Ground(0.0)], "thesis")
+    assert two.touch_key((5.0, 0.0, -RHO + 1e-3), LEVEL) == 0b0101_0101 << 8
+
+
+def test_friction_slope_is_mu_n_over_the_slip_speed_while_sticking():
+    _, cs = _head_on(0.01)
+    n = 1.8e4 * 0.01**2  # K·δ² = 1.8 N per bumper
+    for c in cs:
+        assert c.normal_force_n == pytest.approx(n, rel=1e-12)
+        assert c.friction_slope_n_s_per_m == pytest.approx(0.3 * n / 0.01, rel=1e-12)  # 54
+    model = ContactModel([WALL], "thesis")
+    pos = (10.0 - 0.08 - RHO + 0.01, 0.0, -2.0)
+    sliding = model.contacts(pos, (0.0, 0.0, 1.0), LEVEL, (0.0, 0.0, 0.0))
+    for c in sliding:  # sliding down the wall at 1 m/s: μ·N/√(1 + v_slip²)
+        assert c.friction_slope_n_s_per_m == pytest.approx(0.3 * n / math.sqrt(1 + 1e-4))
+    leaving = model.contacts(pos, (-6.0, 0.0, 0.0), LEVEL, (0.0, 0.0, 0.0))
+    assert [c.friction_slope_n_s_per_m for c in leaving] == [0.0, 0.0]  # clamped: no force
+
+
 def test_housing_stops_a_fast_impact_and_a_slow_one_never_reaches_it():
     """Elastic bumpers (D = 0), head-on: at 2 m/s they take 31.7 mm of their 40 mm and
     return the drone at full speed; at 5 m/s alone they would take 58.4 mm (eq. 3.22's

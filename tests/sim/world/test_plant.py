@@ -645,6 +645,27 @@ def test_substeps_only_while_in_contact():
     assert counts[-50:] == [1] * 50  # after the rebound
 
 
+@MODELS
+def test_substeps_cover_the_friction_of_a_sticking_contact(model):
+    wall = ContactModel([Plane(1.0, 0.0, 0.0, -10.0)], params="thesis")
+    x = 10.0 - ARM - 0.04 + 0.03  # both front bumpers 3 cm into the wall, at rest
+
+    def plant(vz, **changes):
+        state = [0.0] * 6 + [x, 0.0, 0.0, 0.0, -2.0, vz]
+        return Plant(AIR.replace(model=model, **changes), contact=wall, state=state)
+
+    n = 1.8e4 * 0.03**2  # K·δ² = 16.2 N per bumper
+    lever2 = (ARM + 0.01) ** 2 + ARM**2  # P_a: the motor centre moved onto the wall
+    rate = 2 * (0.3 * n / 0.01) * (1 / M + lever2 / IXX)  # μ·N/v_slip on 1/m + r²/I_min
+    assert rate == pytest.approx(38_715, rel=1e-4)
+    assert plant(0.0).substeps(DT) == math.ceil(DT * rate / 1.0) == 39
+    assert plant(0.0, friction_lambda_h=2.0).substeps(DT) == 20
+    assert plant(0.0, max_substeps=16).substeps(DT) == 16
+    # sliding down the wall at 1 m/s the friction's slope is μ·N/|v_t|: the normal force's
+    # own rate sets the count (table 4.6 with the housing, λ ≈ 4700/s: 10 substeps)
+    assert plant(1.0).substeps(DT) == 10
+
+
 def test_contact_moment_is_a_torque_and_its_force_drives_translation():
     class Constant:
         def wrench(self, pos, vel, rot, w):
