@@ -135,7 +135,8 @@ redone: the onset is found by bisection on the contact-free trajectory (to dt/2Â
 plant steps freely to just after it and takes the rest of the tick in substeps. The same
 holds inside a contact: a substep in which another contact begins (a second bumper, the
 housing behind a bumper, a foot: a new bit of the state's ``_touch_key``) is cut at that
-onset by bisection, and the rest of the tick is planned again from there. A head-on wall
+onset by bisection, and the rest of the tick is planned again from there (not for a contact
+with memory, the appendix F listing, whose force is defined per committed step). A head-on wall
 impact then agrees with the solve_ivp reference to ~1e-4 in penetration, duration and
 rebound speed.
 
@@ -940,10 +941,14 @@ class Plant:
         contact begins (a bit of ``_touch_key`` appears: a second bumper, the housing, a
         foot) is cut at the onset, found by bisection to its length/2^12, as
         ``_enter_contact`` cuts the tick (the force can jump there, and RK4 is only first
-        order across a jump); the rest of the tick is then planned again from that state."""
+        order across a jump); the rest of the tick is then planned again from that state.
+        Not for a contact model with memory (``commit``)."""
         y = self._state()
         m = self._m
-        substep, touch_key = self._contact_rk4, self._touch_key
+        substep = self._contact_rk4
+        # a contact with memory (the appendix F listing) defines its force per committed
+        # step, by finite differences: cutting its steps would change the model, not resolve it
+        touch_key = self._touch_key if self._commit is None else _no_key
         key = touch_key(y)
         any_active = obstacle = False
         pieces = onsets = 0
@@ -1498,6 +1503,10 @@ def _mode_rate(k: float, c: float, inertia: float) -> float:
     if disc > 0.0:
         return (c + math.sqrt(disc)) / (2.0 * inertia)
     return math.sqrt(k / inertia)
+
+
+def _no_key(_x: Sequence[float]) -> int:
+    return 0
 
 
 _MAX_ONSETS = 8  # contact onsets a tick is cut at; later ones are stepped across
