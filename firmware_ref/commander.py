@@ -162,14 +162,13 @@ dn² + de² + dd² < 3·2^60 fits int64; the geofence keeps commanded targets wi
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Mapping, Sequence
 from enum import IntEnum
 from types import MappingProxyType
 from typing import Any
 
 from firmware_ref import fixed as fx
+from firmware_ref import units
 from firmware_ref.params import PARAMS, Params
 from protocol import fleet
 
@@ -400,17 +399,24 @@ class Setpoint:
         return {name: getattr(self, name) for name in self.FIELDS}
 
 
-def _q16(x: Any) -> int | None:
-    """A finite real number as Q16, or None."""
-    if isinstance(x, bool) or not isinstance(x, numbers.Real):
-        return None
-    try:
-        f = float(x)
-    except (OverflowError, ValueError):
-        return None
-    if not math.isfinite(f):
-        return None
-    return fx.from_float(f)
+_BAD = -(1 << 40)  # an SI argument that is not a finite number (outside every Q16 range)
+
+
+def _metres(x: Any) -> int:
+    """An SI length or speed as Q16 through whole millimetres (the radio's unit), so a
+    script's command and a ground station's give the same value; _BAD if not a number."""
+    mm = units.si_to_mm(x)
+    return _BAD if mm is None else units.mm_to_q16(mm)
+
+
+def _radians(x: Any) -> int:
+    """An SI angle as Q16 through whole centidegrees (the radio's unit); _BAD if not one."""
+    cdeg = units.si_to_cdeg(x)
+    return _BAD if cdeg is None else units.cdeg_to_q16(cdeg)
+
+
+def _is_q16(x: Any) -> bool:
+    return type(x) is int and fx.INT32_MIN <= x <= fx.INT32_MAX
 
 
 def _clamp_diff(x: int) -> int:
@@ -670,6 +676,10 @@ class Commander:
 
     def takeoff(self, alt: float | None = None) -> Result:
         """Climb to ``alt`` metres above home (default ``cmd.takeoff_alt``), then HOLD."""
+        return self.takeoff_q16(None if alt is None else _metres(alt))
+
+    def takeoff_q16(self, alt: int | None = None) -> Result:
+        """:meth:`takeoff` with ``alt`` in Q16 metres (the radio's path: integer only)."""
         m = self._mode
         if m is Mode.DISARMED:
             return self._answer(Result.NOT_ARMED)
@@ -677,8 +687,8 @@ class Commander:
             return self._answer(Result.BUSY)
         if m in FLYING_MODES and m is not Mode.TAKEOFF:
             return self._answer(Result.ALREADY_FLYING)
-        a = self._takeoff_alt if alt is None else _q16(alt)
-        if a is None or not self._min_alt <= a <= self._max_alt:
+        a = self._takeoff_alt if alt is None else alt
+        if not _is_q16(a) or not self._min_alt <= a <= self._max_alt:
             return self._answer(Result.INVALID_ARGUMENT)
         target_d = -a
         if m is Mode.TAKEOFF:
@@ -732,17 +742,27 @@ class Commander:
         """Fly to the NED point (n, e, d) metres from home (d negative above home) at
         ``speed`` m/s horizontally (default ``cmd.mission_speed``), heading ``yaw`` rad
         (default: keep)."""
+        return self.goto_q16(
+            _metres(n), _metres(e), _metres(d),
+            None if yaw is None else _radians(yaw),
+            None if speed is None else _metres(speed),
+        )  # fmt: skip
+
+    def goto_q16(
+        self, n: int, e: int, d: int, yaw: int | None = None, speed: int | None = None
+    ) -> Result:
+        """:meth:`goto` in Q16 metres, radians and m/s (the radio's path: integer only)."""
         refusal = self._flight_command_mode()
         if refusal is not None:
             return refusal
-        target = self._waypoint((n, e, d))
-        yaw_q = self._sp_yaw if yaw is None else _q16(yaw)
-        speed_q = self._mission_speed if speed is None else _q16(speed)
+        target = self._inside_q16(n, e, d)
+        yaw_q = self._sp_yaw if yaw is None else yaw
+        speed_q = self._mission_speed if speed is None else speed
         if (
             target is None
-            or yaw_q is None
+            or not _is_q16(yaw_q)
             or not -fx.PI <= yaw_q <= fx.PI
-            or speed_q is None
+            or not _is_q16(speed_q)
             or not self._goto_speed_min <= speed_q <= self._goto_speed_max
         ):
             return self._answer(Result.INVALID_ARGUMENT)
@@ -791,22 +811,34 @@ class Commander:
         """Store a mission of 0..``UPLOAD_MAX_WAYPOINTS`` NED waypoints (metres from home;
         none clears it) for :meth:`start_uploaded`, flown at ``speed`` m/s (default
         ``cmd.mission_speed``) and ending in HOLD, or LANDING at the last one if ``land``."""
+        try:
+            wps = [tuple(_metres(c) for c in wp) for wp in mission]
+        except TypeError:
+            wps = None  # type: ignore[assignment]
+        return self.upload_mission_q16(wps, None if speed is None else _metres(speed), land)
+
+    def upload_mission_q16(
+        self,
+        mission: Sequence[Sequence[int]] | None,
+        speed: int | None = None,
+        land: bool = False,
+    ) -> Result:
+        """:meth:`upload_mission` with Q16 waypoints and speed (the radio's path)."""
         if self._mode is Mode.ABORT or self._mode is Mode.MISSION:
             return self._answer(Result.BUSY)
-        try:
-            count = len(mission)
-        except TypeError:
+        if mission is None:
             return self._answer(Result.INVALID_ARGUMENT)
+        count = len(mission)
         if count == 0:
             wps: tuple[tuple[int, int, int], ...] | None = ()
         elif count > UPLOAD_MAX_WAYPOINTS:
             wps = None
         else:
-            wps = self._parse_mission(mission)
-        speed_q = self._mission_speed if speed is None else _q16(speed)
+            wps = self._checked(mission)
+        speed_q = self._mission_speed if speed is None else speed
         if (
             wps is None
-            or speed_q is None
+            or not _is_q16(speed_q)
             or not self._goto_speed_min <= speed_q <= self._goto_speed_max
         ):
             return self._answer(Result.INVALID_ARGUMENT)
@@ -892,17 +924,26 @@ class Commander:
             return self._answer(Result.NO_GNSS_FIX)
         return None
 
-    def _waypoint(self, wp: Any) -> tuple[int, int, int] | None:
-        """A NED waypoint (metres) in Q16 if it is inside the geofence, else None."""
-        try:
-            if len(wp) != 3:
-                return None
-            n, e, d = (_q16(c) for c in wp)
-        except TypeError:
-            return None
-        if n is None or e is None or d is None:
+    def _inside_q16(self, n: Any, e: Any, d: Any) -> tuple[int, int, int] | None:
+        """A Q16 NED waypoint if it is one and inside the geofence, else None."""
+        if not (_is_q16(n) and _is_q16(e) and _is_q16(d)):
             return None
         return self._inside(n, e, d)
+
+    def _checked(self, mission: Sequence[Any]) -> tuple[tuple[int, int, int], ...] | None:
+        """Q16 waypoints, each a 3-sequence inside the geofence, or None."""
+        out = []
+        for wp in mission:
+            try:
+                if len(wp) != 3:
+                    return None
+            except TypeError:
+                return None
+            checked = self._inside_q16(*wp)
+            if checked is None:
+                return None
+            out.append(checked)
+        return tuple(out)
 
     def _inside(self, n: int, e: int, d: int) -> tuple[int, int, int] | None:
         if not -self._max_alt <= d <= -self._min_alt:
@@ -917,21 +958,17 @@ class Commander:
             wps = _MISSIONS_Q16.get(mission)
             if wps is None:
                 return None
-            checked = tuple(self._inside(*wp) for wp in wps)
-        else:
-            try:
-                count = len(mission)
-            except TypeError:
-                return None
-            if not 1 <= count <= MAX_WAYPOINTS:
-                return None
-            try:
-                checked = tuple(self._waypoint(wp) for wp in mission)
-            except TypeError:
-                return None
-        if any(wp is None for wp in checked):
+            return self._checked(wps)
+        try:
+            count = len(mission)
+        except TypeError:
             return None
-        return checked  # type: ignore[return-value]
+        if not 1 <= count <= MAX_WAYPOINTS:
+            return None
+        try:
+            return self._checked([tuple(_metres(c) for c in wp) for wp in mission])
+        except TypeError:
+            return None
 
     # -- motion ------------------------------------------------------------------------------
 

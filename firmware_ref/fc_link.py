@@ -66,6 +66,7 @@ the gate, 5–7/10).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from firmware_ref import fixed as fx
@@ -241,7 +242,9 @@ class MspFcLink:
         self._lost_us = p["fc.lost_ms"] * 1000
         self._arm_block_us = p["fc.arm_block_ms"] * 1000
         self._cycle = POLL_CYCLE_MOTORS if p["fc.poll_motors"] else POLL_CYCLE
-        self._polls_per_tick = self._poll_rate(p) / self.link_hz
+        # polls per second, whole: the link ticks add it to a credit and poll once per
+        # link_hz of credit (integer arithmetic in the tick)
+        self._polls_per_s = math.floor(self._poll_rate(p))
         self._msp_rate = p["fc.msp_rate_hz"]
         self._baud = p["fc.baud"]
         b = self.budget()
@@ -275,7 +278,7 @@ class MspFcLink:
         self._step = 0  # index into IDENTIFY
         self._box_page = 0  # the MSP_BOXIDS page asked for
         self._outstanding: dict[int, int] = {}  # cmd → time sent (µs)
-        self._credit = 0.0
+        self._credit = 0
         self._poll_i = 0
         self._started_us: int | None = None
         self.last_rx_us: int | None = None
@@ -298,7 +301,7 @@ class MspFcLink:
 
     def budget(self) -> LinkBudget:
         """Requests and bytes per second of the running link at these parameters."""
-        polls = self._polls_per_tick * self.link_hz
+        polls = float(self._polls_per_s)
         rc_frame = _V1_OVERHEAD + 2 * self._channels
         tx = self.link_hz * rc_frame + polls * _V1_OVERHEAD
         rx = self.link_hz * _V1_OVERHEAD + polls * _mean_reply(self._cycle)
@@ -464,9 +467,9 @@ class MspFcLink:
         self._track_arming(now_us, cmd)
         self.uart.write(msp.encode_request(msp.MSP_SET_RAW_RC, self.rc_payload(cmd)))
         self.stats["rc_sent"] += 1
-        self._credit += self._polls_per_tick
-        while self._credit >= 1.0:
-            self._credit -= 1.0
+        self._credit += self._polls_per_s
+        while self._credit >= self.link_hz:
+            self._credit -= self.link_hz
             self._request(now_us, self._next_poll(cmd))
 
     def _request(self, now_us: int, cmd: int, payload: bytes = b"") -> None:

@@ -83,7 +83,6 @@ go through the HAL ``Uart`` given. (pymavlink's MAVLink object, inside the codec
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -94,6 +93,7 @@ from firmware_ref.fc_link import FC_ARMING_BLOCKED, FC_LINK_LOST, ContactGate, F
 from firmware_ref.hal import Uart
 from firmware_ref.params import Params
 from firmware_ref.sticks import Sticks
+from firmware_ref.units import float32_bits_to_q16
 from protocol import mavlink as mav
 
 __all__ = [
@@ -258,10 +258,13 @@ class MavlinkFcLink:
         if name == "HEARTBEAT":
             self._on_heartbeat(now_us, msg)
         elif name == "ATTITUDE":
-            if not (math.isfinite(msg.roll) and math.isfinite(msg.pitch)):
+            # the float fields' bits, converted in integers (no float in the tick)
+            roll = float32_bits_to_q16(mav.field_bits(msg, "roll"))
+            pitch = float32_bits_to_q16(mav.field_bits(msg, "pitch"))
+            if roll is None or pitch is None:
                 self.stats["bad_values"] += 1
                 return
-            self.attitude.set_fc(fx.from_float(msg.roll), fx.from_float(msg.pitch))
+            self.attitude.set_fc(roll, pitch)
         elif name == "SCALED_IMU":
             g = self._g
             ax, ay = fx.muldiv(msg.xacc, g, 1000), fx.muldiv(msg.yacc, g, 1000)

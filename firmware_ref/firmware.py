@@ -3,15 +3,18 @@
 ``Firmware.tick`` is the whole pipeline; each stage runs in its rate group (see
 ``firmware_ref.scheduler`` and the ``sched.*`` parameters):
 
-| stage                                  | group     | rate    |
-|----------------------------------------|-----------|---------|
-| fleet radio (commands, ACKs, telemetry) | fast      | 1 kHz   |
-| sensor drivers (baro, compass, GNSS)    | fast      | 1 kHz   |
-| attitude estimate (IMU, compass)        | attitude  | 500 Hz  |
-| altitude and N/E position estimates     | control   | 100 Hz  |
-| commander (modes, failsafes, setpoint)  | slow      | 10 Hz   |
-| altitude and position controllers       | control   | 100 Hz  |
-| setpoints to the flight controller      | link      | 50 Hz   |
+| stage                                         | group    | rate (default) |
+|-----------------------------------------------|----------|----------------|
+| fleet radio (commands, ACKs, telemetry)       | fast     | 1 kHz          |
+| FC link in, sensor drivers (baro, compass, GNSS) | fast  | 1 kHz          |
+| attitude estimate (IMU, compass)              | attitude | 500 Hz         |
+| altitude and N/E position estimates           | control  | 100 Hz         |
+| commander (modes, failsafes, setpoint)        | slow     | 10 Hz          |
+| altitude and position controllers             | control  | 100 Hz         |
+| setpoints to the flight controller            | link     | 50 Hz          |
+
+Each group runs every ``sched.tick_hz / sched.<group>_hz`` ticks at its phase (its index in
+the group list: fast on tick 0, attitude on odd ticks, control on ticks ≡ 2 mod 10, …).
 
 The measurements arrive in :class:`Sensors`: the sensor drivers fill it when the firmware
 is given its buses (:class:`SensorHal`); without a HAL a caller fills it directly. Given the
@@ -47,6 +50,7 @@ from firmware_ref.scheduler import Scheduler
 from protocol.fleet import HEALTH_BITS
 
 FC_PROTOCOLS = ("msp", "mavlink")
+STAGE_GROUPS = ("fast", "attitude", "control", "link", "slow")  # the rate groups tick() runs
 
 BARO_FAULT = HEALTH_BITS["BARO_FAULT"]
 
@@ -142,7 +146,7 @@ class Firmware:
         neither)."""
         self.params = p = params if params is not None else Params()
         self.scheduler = s = Scheduler.from_params(p)
-        for group in ("attitude", "control", "link", "slow"):
+        for group in STAGE_GROUPS:
             if group not in s.groups:
                 raise ValueError(f"the firmware needs the rate group {group!r}")
         self._gravity = fx.from_float(p["vehicle.gravity"])
@@ -172,20 +176,18 @@ class Firmware:
         self._roll_sp = self._pitch_sp = 0
         self.drivers = None if hal is None else SensorDrivers(hal, p)
         self._seq = [0, 0, 0]
-        slots = [
-            tuple(s.due(name, k) for name in ("attitude", "control", "link", "slow"))
-            for k in range(s.cycle)
-        ]
-        self._due = slots
+        # which groups run on each tick of the schedule's cycle (sched.*_hz, phases)
+        self._due = [tuple(s.due(name, k) for name in STAGE_GROUPS) for k in range(s.cycle)]
 
     def tick(self, now_us: int) -> FcCommand:
         """One tick of the 1 kHz loop; returns the flight controller's command."""
         s = self.scheduler
-        attitude, control, link, slow = self._due[s.ticks % s.cycle]
-        if self.radio is not None:  # fleet commands in, ACKs and telemetry out
-            self.radio.update(now_us, self)
-        if self.drivers is not None or self.fc_link is not None:
-            self.acquire(now_us)
+        fast, attitude, control, link, slow = self._due[s.ticks % s.cycle]
+        if fast:
+            if self.radio is not None:  # fleet commands in, ACKs and telemetry out
+                self.radio.update(now_us, self)
+            if self.drivers is not None or self.fc_link is not None:
+                self.acquire(now_us)
         if attitude:
             self.estimate_attitude()
         if control:

@@ -84,7 +84,6 @@ starts at 100 %, not 20 %); 255 until the first.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections import Counter
 from typing import Any
 
@@ -93,6 +92,7 @@ from firmware_ref.battery import pack_percent
 from firmware_ref.commander import FLEET_RESULT, LINK_NEVER
 from firmware_ref.hal import Nvs, Radio, RadioError
 from firmware_ref.params import Params
+from firmware_ref.units import cdeg_to_q16, mm_to_q16
 from protocol import fleet
 from protocol.espnow import BROADCAST_MAC
 
@@ -415,21 +415,21 @@ class RadioEndpoint:
         elif code == fleet.DISARM:
             result = commander.disarm()
         elif code == fleet.TAKEOFF:
-            result = commander.takeoff(cmd.altitude_mm / 1000)
+            result = commander.takeoff_q16(mm_to_q16(cmd.altitude_mm))
         elif code == fleet.LAND:
             result = commander.land()
         elif code == fleet.ABORT:
             result = commander.abort()
         elif code == fleet.GOTO:
-            yaw = None if cmd.yaw_cdeg == fleet.YAW_KEEP else cmd.yaw_cdeg * math.pi / 18000
-            speed = None if cmd.speed_mm_s == 0 else cmd.speed_mm_s / 1000
-            result = commander.goto(
-                cmd.north_mm / 1000, cmd.east_mm / 1000, cmd.down_mm / 1000, yaw, speed
+            yaw = None if cmd.yaw_cdeg == fleet.YAW_KEEP else cdeg_to_q16(cmd.yaw_cdeg)
+            speed = None if cmd.speed_mm_s == 0 else mm_to_q16(cmd.speed_mm_s)
+            result = commander.goto_q16(
+                mm_to_q16(cmd.north_mm), mm_to_q16(cmd.east_mm), mm_to_q16(cmd.down_mm), yaw, speed
             )
         elif code == fleet.MISSION_UPLOAD:
-            speed = None if cmd.speed_mm_s == 0 else cmd.speed_mm_s / 1000
-            wps = [(n / 1000, e / 1000, d / 1000) for n, e, d in cmd.waypoints]
-            result = commander.upload_mission(wps, speed, cmd.end == fleet.MISSION_END_LAND)
+            speed = None if cmd.speed_mm_s == 0 else mm_to_q16(cmd.speed_mm_s)
+            wps = [(mm_to_q16(n), mm_to_q16(e), mm_to_q16(d)) for n, e, d in cmd.waypoints]
+            result = commander.upload_mission_q16(wps, speed, cmd.end == fleet.MISSION_END_LAND)
         elif code == fleet.MISSION_START:
             result = commander.start_uploaded(cmd.first_item)
         else:

@@ -17,29 +17,113 @@ say, such as one over MAVLink) they are linear with full stick at ``fc.angle_lim
 
 C is a curve's output over its full-stick output (angle mode up to Betaflight 4.4: the
 identity; from 4.5: setpoint(x)/setpoint(1)). :class:`StickCurve` tabulates it at
-``POINTS`` + 1 deflections once, when the FC's rates arrive (floating point, once; the ESP32
-has an FPU), and inverts it every link tick in Q16: a binary search of the table and a
-straight line between its two points (for the default ACTUAL curve the deflection comes
-out within 2·10⁻⁴ of the exact inverse, a tenth of a microsecond of stick: the Q16
+``POINTS`` + 1 deflections once, when the FC's rates arrive (in the tick that receives
+MSP_RC_TUNING: :func:`rate_curve_q16`, Betaflight's ``applyRates`` in integer arithmetic;
+the table is within 5·10⁻⁴ of the float curve's for any setting of the five rate types, a
+quarter of a microsecond of stick), and inverts it every link tick in Q16: a binary search
+of the table and a straight line between its two points (for the default ACTUAL curve the
+deflection comes out within 2·10⁻⁴ of the exact inverse, a tenth of a microsecond of stick: the Q16
 resolution of the output where the curve is flattest).
 """
 
 from __future__ import annotations
 
-import math
 from bisect import bisect_left
 
 from firmware_ref import fixed as fx
 from firmware_ref.params import Params
-from protocol.betaflight_rates import AxisRates
+from protocol.betaflight_rates import (
+    RATES_TYPE_ACTUAL,
+    RATES_TYPE_BETAFLIGHT,
+    RATES_TYPE_KISS,
+    RATES_TYPE_RACEFLIGHT,
+    RC_RATE_INCREMENTAL,
+    SETPOINT_RATE_LIMIT,
+    AxisRates,
+)
 
-__all__ = ["POINTS", "StickCurve", "Sticks"]
+__all__ = ["POINTS", "StickCurve", "Sticks", "rate_curve_q16"]
 
 POINTS = 128  # table intervals over 0..full stick
 STICK_MID = 1500
 STICK_HALF = 500
 STICK_MIN = 1000
 STICK_MAX = 2000
+
+
+ONE = fx.ONE
+_RC_INCREMENTAL = fx.from_float(RC_RATE_INCREMENTAL)  # constants: at import
+_SETPOINT_LIMIT = round(SETPOINT_RATE_LIMIT) << 16
+_ONE_PERCENT = ONE // 100  # Betaflight's constrainf(…, 0.01, 1) floor
+
+
+def _m(a: int, b: int) -> int:
+    """a·b in Q16, rounded half up, not saturated (int64 in C: the curve's values reach
+    2^34 for settings no pilot flies)."""
+    return (a * b + 0x8000) >> 16
+
+
+def _d(a: int, b: int) -> int:
+    """a / b in Q16, truncated toward zero (int64 in C; b > 0 here)."""
+    q = (abs(a) << 16) // b
+    return -q if a < 0 else q
+
+
+def _trunc(value: int, divisor: int) -> int:
+    """value / divisor, truncated toward zero (as C divides)."""
+    q = abs(value) // divisor
+    return -q if value < 0 else q
+
+
+def _pct(value: int) -> int:
+    """value / 100, truncated toward zero (a CLI setting in percent applied to Q16)."""
+    return _trunc(value, 100)
+
+
+def _clamp(v: int, lo: int, hi: int) -> int:
+    return lo if v < lo else hi if v > hi else v
+
+
+def rate_curve_q16(rates: AxisRates, x: int) -> int:
+    """``applyRates(axis, x, |x|)`` of ``protocol.betaflight_rates.AxisRates.curve`` in
+    integer arithmetic: the rate (Q16 °/s, int64) at deflection ``x`` (Q16, −ONE..ONE)."""
+    a = -x if x < 0 else x
+    kind = rates.rates_type
+    expo = _pct(rates.expo * ONE)
+    if kind == RATES_TYPE_BETAFLIGHT:
+        if rates.expo:
+            x = _m(_m(x, _m(_m(a, a), a)), expo) + _m(x, ONE - expo)
+        rc = rates.rc_rate * ONE  # Q16 hundredths: rc_rate/100 is the CLI's rate
+        if rates.rc_rate > 200:
+            rc += _m(_RC_INCREMENTAL, rc - 200 * ONE)
+        rate = 2 * _m(rc, x)  # 200 · (rc/100) · x
+        if rates.rate:
+            rate = _d(rate, _clamp(ONE - _pct(a * rates.rate), _ONE_PERCENT, ONE))
+        return rate
+    if kind == RATES_TYPE_RACEFLIGHT:
+        shaped = (ONE + _pct(rates.expo * (_m(x, x) - ONE))) * x  # Q32
+        scale = (ONE + _pct(a * rates.rate)) * 10 * rates.rc_rate
+        return (shaped * scale + (1 << 31)) >> 32  # one rounding (int64 in C)
+    if kind == RATES_TYPE_KISS:
+        use_rates = _d(ONE, _clamp(ONE - _pct(a * rates.rate), _ONE_PERCENT, ONE))
+        x3 = _m(_m(x, x), x)
+        command = _m(x3, expo) + _m(x, ONE - expo)  # before rc_rate/1000
+        rate = 2 * rates.rc_rate * _m(use_rates, command)  # 2000 · use_rates · command
+        return _clamp(rate, -_SETPOINT_LIMIT, _SETPOINT_LIMIT)
+    if kind == RATES_TYPE_ACTUAL:
+        x2 = _m(x, x)
+        x5 = _m(_m(x2, x2), x)
+        inner = _m(x5, expo) + _m(x, ONE - expo)
+        centre = rates.rc_rate * 10
+        movement = max(0, rates.rate * 10 - centre)
+        return x * centre + ((a * inner * movement + 0x8000) >> 16)  # one rounding
+    # QUICK, quickrates_rc_expo off
+    rc = rates.rc_rate * 2
+    max_dps = max(rates.rate * 10, rc)
+    super_config = ONE - (rc << 16) // max_dps
+    shaped = _m(_m(_m(a, a), a), expo) + _m(a, ONE - expo)
+    factor = _d(ONE, _clamp(ONE - _m(shaped, super_config), _ONE_PERCENT, ONE))
+    return _clamp(_m(x * rc, factor), -_SETPOINT_LIMIT, _SETPOINT_LIMIT)
 
 
 class StickCurve:
@@ -81,11 +165,12 @@ class StickCurve:
     def rate(cls, rates: AxisRates) -> StickCurve:
         """A rate stick (yaw), and angle mode from 4.5: the setpoint over the full-stick
         rate ``rates.max_rate``."""
-        full = rates.max_rate
+        full = rate_curve_q16(rates, ONE)
         if not full > 0:
             raise ValueError(f"rates {rates} give no rate at full stick")
-        table = [fx.from_float(rates.curve(i / POINTS) / full) for i in range(POINTS + 1)]
-        return cls(table, top=fx.from_float(min(1.0, rates.rate_limit / full)))
+        step = ONE // POINTS
+        table = [_d(rate_curve_q16(rates, i * step), full) for i in range(POINTS + 1)]
+        return cls(table, top=min(ONE, _d(rates.rate_limit << 16, full)))
 
     def invert(self, out: int) -> int:
         """The deflection (Q16, −ONE..ONE) whose output is ``out`` (Q16); beyond ``top``,
@@ -140,7 +225,7 @@ class Sticks:
             self._roll = StickCurve.angle(roll, angle_from_setpoint)
             self._pitch = StickCurve.angle(pitch, angle_from_setpoint)
             self._yaw = StickCurve.rate(yaw)
-            self._yaw_max = fx.from_float(math.radians(yaw.max_rate))
+            self._yaw_max = fx.muldiv(rate_curve_q16(yaw, ONE), fx.PI, 180 << 16)
         if angle_limit_deg is not None:
             if not 0 < angle_limit_deg <= 90:
                 raise ValueError(f"FC angle_limit {angle_limit_deg}° is not in 1..90")

@@ -70,6 +70,7 @@ import inspect
 import math
 import numbers
 import operator
+import re
 import struct
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -94,6 +95,7 @@ __all__ = [
     "attitude",
     "command_ack",
     "command_long",
+    "field_bits",
     "global_position_int",
     "gps_raw_int",
     "heartbeat",
@@ -1094,3 +1096,36 @@ def hil_actuator_controls(
         mode=mode,
         flags=flags,
     )
+
+
+# -- raw field bits (a reader with no floats) -----------------------------------------------
+
+_FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
+_OFFSETS: dict[type, dict[str, int]] = {}
+
+
+def _offsets(cls: type) -> dict[str, int]:
+    """Byte offset of each field of a message class in its (wire-ordered) payload."""
+    offsets = _OFFSETS.get(cls)
+    if offsets is None:
+        items = _FORMAT_ITEM.findall(cls.unpacker.format.lstrip("<"))
+        offsets, at = {}, 0
+        for name, (count, code) in zip(cls.ordered_fieldnames, items, strict=True):
+            offsets[name] = at
+            at += struct.calcsize("<" + count + code)
+        _OFFSETS[cls] = offsets
+    return offsets
+
+
+def field_bits(msg: Any, name: str) -> int:
+    """The 32 bits of a received message's 4-byte field as they came on the wire (little
+    endian; a float field's IEEE 754 bits), read from the frame, not from the decoded
+    value: a reader that must not touch a float (the firmware's tick) converts them itself
+    (``firmware_ref.units.float32_bits_to_q16``). A MAVLink 2 payload whose trailing zeros
+    were truncated is read as zero-extended."""
+    frame = msg.get_msgbuf()
+    header = 10 if frame[0] == PROTOCOL_MARKER_V2 else 6
+    start = header + _offsets(type(msg))[name]
+    end = header + frame[1]
+    raw = bytes(frame[start : min(start + 4, end)]) if start < end else b""
+    return int.from_bytes(raw.ljust(4, b"\0"), "little")

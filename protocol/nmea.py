@@ -43,6 +43,11 @@ fields (time ``hhmmss.ss``, date ``ddmmyy``, lat ``ddmm.mmmmm``, lon ``dddmm.mmm
 their text. :func:`degrees`, :func:`parse_time`, :func:`time_of_day_us`, :func:`parse_date`
 and :func:`knots_to_mps` derive what a driver needs; :func:`format_lat`, :func:`format_lon`,
 :func:`format_time` and :func:`format_date` produce the text for :func:`build`.
+
+A parser with no floats (the firmware's: its tick is integer arithmetic) frames with
+``NmeaFramer(numbers=False)``: every field keeps its text, and :func:`scaled` and
+:func:`angle_e7` read decimals and angles as integers (NMEA 0183's number: an optional sign,
+digits with at most one decimal point).
 """
 
 from __future__ import annotations
@@ -73,6 +78,7 @@ __all__ = [
     "NmeaFramer",
     "NmeaParser",
     "NmeaSentence",
+    "angle_e7",
     "build",
     "decode",
     "degrees",
@@ -84,6 +90,7 @@ __all__ = [
     "knots_to_mps",
     "parse_date",
     "parse_time",
+    "scaled",
     "time_of_day_us",
 ]
 
@@ -273,8 +280,9 @@ _INTS.update((f"{i:0{width}d}", i) for width in (1, 2, 3) for i in range(10**wid
 # of a layout: ``print(_decoder_source("GGA", 14, LAYOUTS["GGA"][14]))``.
 
 
-def _decoder_source(name: str, count: int, layout: tuple[Field, ...]) -> str:
-    """The source of the decoder of ``layout`` (sentence type ``name``, ``count`` fields)."""
+def _decoder_source(name: str, count: int, layout: tuple[Field, ...], numbers: bool = True) -> str:
+    """The source of the decoder of ``layout`` (sentence type ``name``, ``count`` fields);
+    with ``numbers`` False every field stays text."""
     lines = [
         f"def decode_{name}_{count}(parts):",
         f"    _, {', '.join(f[0] for f in layout)} = parts",
@@ -283,7 +291,7 @@ def _decoder_source(name: str, count: int, layout: tuple[Field, ...]) -> str:
     for field, kind, _ in layout:
         if not field.isidentifier() or iskeyword(field) or field in ("_", "parts", "ints", "float"):
             raise AssertionError(f"NMEA field name {field!r} cannot be a local variable")
-        if kind == _TEXT:
+        if kind == _TEXT or not numbers:
             expr = f"{field} or None"
         elif kind == _INT:
             expr = f"ints[{field}]"
@@ -295,10 +303,10 @@ def _decoder_source(name: str, count: int, layout: tuple[Field, ...]) -> str:
 
 
 def _make_decoder(
-    name: str, count: int, layout: tuple[Field, ...]
+    name: str, count: int, layout: tuple[Field, ...], numbers: bool = True
 ) -> Callable[[list[str]], dict[str, Any]]:
     """Compile the decoder of one layout: ``parts`` (address first) -> fields dict."""
-    source = _decoder_source(name, count, layout)
+    source = _decoder_source(name, count, layout, numbers)
     code = compile(source, f"<protocol.nmea decoder {name} {count}>", "exec")
     namespace: dict[str, Any] = {}
     exec(code, {"__builtins__": {}, "float": float, "ints": _INTS}, namespace)
@@ -308,6 +316,14 @@ def _make_decoder(
 # decoders by type, keyed by len(parts) = data fields + 1 (the address)
 _DECODERS: dict[str, dict[int, Callable[[list[str]], dict[str, Any]]]] = {
     name: {count + 1: _make_decoder(name, count, layout) for count, layout in layouts.items()}
+    for name, layouts in LAYOUTS.items()
+}
+# the same with every field as text (NmeaFramer(numbers=False))
+_TEXT_DECODERS: dict[str, dict[int, Callable[[list[str]], dict[str, Any]]]] = {
+    name: {
+        count + 1: _make_decoder(name, count, layout, numbers=False)
+        for count, layout in layouts.items()
+    }
     for name, layouts in LAYOUTS.items()
 }
 
@@ -413,10 +429,14 @@ class NmeaFramer:
 
     lead = _DOLLAR
 
-    def __init__(self, max_length: int = MAX_LENGTH) -> None:
+    def __init__(self, max_length: int = MAX_LENGTH, numbers: bool = True) -> None:
+        """``numbers`` False: integer and decimal fields keep their text (no float made;
+        :func:`scaled` reads them)."""
         if not isinstance(max_length, int) or max_length < 11:
             raise ValueError(f"max_length must be an int >= 11, got {max_length!r}")
         self.max_length = max_length
+        self.numbers = numbers
+        self._decoders = _DECODERS if numbers else _TEXT_DECODERS
 
     def parse(self, buf: bytes, pos: int) -> tuple[NmeaSentence | None, int, str | None]:
         """Decide the candidate at ``buf[pos]`` (the stream contract of protocol.stream)."""
@@ -452,6 +472,8 @@ class NmeaFramer:
         if entry is None:
             return None, end, MALFORMED
         talker, name, decoders = entry
+        if decoders is not None and not self.numbers:
+            decoders = self._decoders.get(name)
         if decoders is None:
             fields = _generic_fields(parts[1:])
         else:
@@ -497,16 +519,19 @@ class NmeaFramer:
 class NmeaParser(StreamParser):
     """Stream parser for a byte stream of NMEA sentences (frames are :class:`NmeaSentence`)."""
 
-    def __init__(self, max_length: int = MAX_LENGTH) -> None:
-        super().__init__([NmeaFramer(max_length)])
+    def __init__(self, max_length: int = MAX_LENGTH, numbers: bool = True) -> None:
+        super().__init__([NmeaFramer(max_length, numbers)])
 
 
-def decode(data: bytes | bytearray | memoryview, max_length: int = MAX_LENGTH) -> NmeaSentence:
-    """Decode exactly one complete sentence; raise ValueError saying why it is not one."""
+def decode(
+    data: bytes | bytearray | memoryview, max_length: int = MAX_LENGTH, numbers: bool = True
+) -> NmeaSentence:
+    """Decode exactly one complete sentence; raise ValueError saying why it is not one.
+    ``numbers`` False keeps every field's text (see :class:`NmeaFramer`)."""
     data = bytes(data)
     if data[:1] != b"$":
         raise ValueError(f"not an NMEA sentence (no leading '$'): {data[:20]!r}")
-    frame, end, reason = NmeaFramer(max_length).parse(data, 0)
+    frame, end, reason = NmeaFramer(max_length, numbers).parse(data, 0)
     if frame is None:
         raise ValueError(f"invalid NMEA sentence ({reason or TRUNCATED}): {data!r}")
     if end != len(data):
@@ -656,6 +681,44 @@ _ANGLE = re.compile(r"(\d+)(\d\d(?:\.\d*)?)")
 _TIME = re.compile(r"(\d\d)(\d\d)(\d\d)(?:\.(\d*))?")
 _DATE = re.compile(r"(\d\d)(\d\d)(\d\d)")
 _HEMISPHERES = {"N": (1.0, 90), "S": (-1.0, 90), "E": (1.0, 180), "W": (-1.0, 180)}
+_NUMBER = re.compile(r"([+-]?)(\d*)(?:\.(\d*))?")
+_SIGNS = {"N": 1, "S": -1, "E": 1, "W": -1}
+
+
+def scaled(text: str | None, places: int) -> int | None:
+    """An NMEA decimal field as an integer in units of 10^-``places``, rounded half away from
+    zero (``scaled("12.345", 2)`` is 1235); None if empty. Integer arithmetic only.
+    ValueError for text that is not an optional sign and digits with at most one decimal
+    point (``nan``, ``1e3``, ``1_0``, `` 1``)."""
+    if not text:
+        return None
+    match = _NUMBER.fullmatch(text)
+    if match is None or not (match[2] or match[3]):
+        raise ValueError(f"not an NMEA number: {text!r}")
+    frac = match[3] or ""
+    digits = (match[2] or "0") + frac[:places].ljust(places, "0")
+    value = int(digits)
+    if len(frac) > places and frac[places] >= "5":
+        value += 1
+    return -value if match[1] == "-" else value
+
+
+def angle_e7(text: str | None, hemisphere: str | None) -> int | None:
+    """Signed 1e-7 degrees from ``ddmm.mmmmm``/``dddmm.mmmmm`` and N/S/E/W, rounded half
+    away from zero; None if ``text`` is empty or None. Integer arithmetic only; ValueError
+    as :func:`degrees` (malformed, another hemisphere, out of range)."""
+    if not text:
+        return None
+    match = _ANGLE.fullmatch(text)
+    sign = _SIGNS.get(hemisphere)  # type: ignore[arg-type]
+    if sign is None or match is None:
+        raise ValueError(f"not an NMEA angle: {text!r} {hemisphere!r}")
+    limit = _HEMISPHERES[hemisphere][1]  # type: ignore[index]
+    whole = int(match[1])
+    minutes_e7 = scaled(match[2], 7)  # 1e-7 minutes
+    if minutes_e7 >= 600_000_000 or whole * 60 * 10**7 + minutes_e7 > limit * 60 * 10**7:
+        raise ValueError(f"NMEA angle out of range: {text!r} {hemisphere!r}")
+    return sign * (whole * 10**7 + (minutes_e7 + 30) // 60)
 
 
 def degrees(text: str | None, hemisphere: str | None) -> float | None:

@@ -76,15 +76,16 @@ relative to the ground reference p0::
 — ArduPilot's ``get_altitude_difference`` with the standard-atmosphere ground temperature
 rather than the measured one (the die is warmer than the air). This is the exact inverse of
 the atmosphere the simulation uses. Per sample the firmware does not compute a power: at
-set-up (when the ground reference is taken) :class:`AltitudeTable` tabulates h, Q16, every
-64 Pa of p − p0 over −32768..+8192 Pa (641 int32, 2.5 KB; at sea level that is about
-+3170..−640 m) with floats, and each sample is an integer interpolation (int64 product).
-Its error against the exact formula (tests/firmware/drivers/test_ms5611.py checks each bound): over
-−100..+1000 m relative, below 0.6 mm for grounds from sea level to 1000 m (90..110 kPa) and
-below 2 mm for any ground down to 50 kPa (5.5 km); over the whole table below 1 mm (90..110
-kPa), 1 cm for a 50 kPa ground (where it reaches 7 km up). Outside the table the end
-segments are extrapolated linearly. One pressure LSB (1 Pa) is 8.3 cm at sea level: the
-input's quantisation, not the conversion, limits the resolution.
+start-up (module import, before the first tick; in C a ``const`` table) the standard pressure
+altitude h_ISA is tabulated, Q16 m, every 32 Pa of absolute pressure over the sensor's
+1000..120000 Pa (3721 int32, 14.5 KB); when the ground reference is taken its h_ISA(p0) is one
+integer interpolation, and each sample is another (int64 product) and a subtraction. Its
+error against the exact formula (tests/firmware/drivers/test_ms5611.py checks each bound): over
+−100..+1000 m relative, below 0.15 mm for grounds from sea level to 1000 m (90..110 kPa) and
+below 0.3 mm for any ground down to 50 kPa (5.5 km); over −32768..+8192 Pa of p − p0 below
+0.2 mm (90..110 kPa), 2 mm for a 50 kPa ground (where that reaches 7 km up). Outside the
+table the end segments are extrapolated linearly. One pressure LSB (1 Pa) is 8.3 cm at sea
+level: the input's quantisation, not the conversion, limits the resolution.
 
 Not handled: the MS5607 (§1.9), whose OFF/SENS scaling differs; one read with these
 formulas gives about half the true pressure. PX4 detects it by a < 520 mbar heuristic;
@@ -101,7 +102,6 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from functools import lru_cache
 from typing import NamedTuple
 
 from firmware_ref import fixed as fx
@@ -119,6 +119,7 @@ __all__ = [
     "CMD_PROM_RD",
     "CMD_RESET",
     "CONVERSION_TIME_MAX_US",
+    "ISA_HEIGHT_TABLE",
     "OSR_CODES",
     "RESET_TIME_US",
     "AltitudeTable",
@@ -128,6 +129,8 @@ __all__ = [
     "compensate",
     "compensation_terms",
     "crc4",
+    "isa_height",
+    "isa_height_q16",
     "pressure_to_altitude",
     "prom_valid",
 ]
@@ -161,9 +164,9 @@ ISA_G = 9.80665
 ISA_R = 287.05287  # J/(kg·K)
 ISA_EXPONENT = ISA_R * ISA_LAPSE_K_PER_M / ISA_G  # 0.190263
 
-ALT_TABLE_SHIFT = 6  # 64 Pa per step
-ALT_TABLE_FIRST_PA = -32768  # p − p0 at entry 0
-ALT_TABLE_LEN = 641  # up to +8192 Pa
+ALT_TABLE_SHIFT = 5  # 32 Pa per step
+ALT_TABLE_FIRST_PA = PRESSURE_MIN_PA  # the absolute pressure of entry 0
+ALT_TABLE_LEN = ((PRESSURE_MAX_PA - PRESSURE_MIN_PA) >> ALT_TABLE_SHIFT) + 2  # to ≥ 120 kPa
 _SEG_SHIFT = ALT_TABLE_SHIFT + 8  # one step in Q8 Pa
 _SEG_ROUND = 1 << (_SEG_SHIFT - 1)
 _FIRST_Q8 = ALT_TABLE_FIRST_PA << 8
@@ -246,48 +249,54 @@ def altitude_exact(pressure_pa: float, ground_pa: float) -> float:
     return t_ground / ISA_LAPSE_K_PER_M * (1.0 - (pressure_pa / ground_pa) ** ISA_EXPONENT)
 
 
-class AltitudeTable:
-    """Pressure → height above the ground reference, Q16 m, by a table built once (floats,
-    at set-up) and integer interpolation per sample (see the module docstring)."""
+def isa_height(pressure_pa: float) -> float:
+    """The standard pressure altitude h_ISA (m above the 101325 Pa level) of a pressure
+    (float; what the start-up table holds)."""
+    return ISA_T0_K / ISA_LAPSE_K_PER_M * (1.0 - (pressure_pa / ISA_P0_PA) ** ISA_EXPONENT)
 
-    __slots__ = ("_table", "ground_pa_q8")
+
+#: h_ISA (Q16 m) every 2^ALT_TABLE_SHIFT Pa from ALT_TABLE_FIRST_PA: built once at import
+ISA_HEIGHT_TABLE: tuple[int, ...] = tuple(
+    fx.from_float(isa_height(ALT_TABLE_FIRST_PA + (k << ALT_TABLE_SHIFT)))
+    for k in range(ALT_TABLE_LEN)
+)
+
+
+def isa_height_q16(pressure_pa_q8: int) -> int:
+    """h_ISA (Q16 m) of a pressure in Pa × 256, interpolated in :data:`ISA_HEIGHT_TABLE`
+    (the end segments extended beyond it). Integer arithmetic only."""
+    u = pressure_pa_q8 - _FIRST_Q8
+    i = u >> _SEG_SHIFT
+    if i < 0:
+        i = 0
+    elif i > ALT_TABLE_LEN - 2:
+        i = ALT_TABLE_LEN - 2
+    t = ISA_HEIGHT_TABLE
+    h0 = t[i]
+    return h0 + (((t[i + 1] - h0) * (u - (i << _SEG_SHIFT)) + _SEG_ROUND) >> _SEG_SHIFT)
+
+
+class AltitudeTable:
+    """Pressure → height above the ground reference, Q16 m: h_ISA(p) − h_ISA(p0), both
+    from the start-up table (see the module docstring). Integer arithmetic only."""
+
+    __slots__ = ("_h0", "ground_pa_q8")
 
     def __init__(self, ground_pa_q8: int) -> None:
         if not PRESSURE_MIN_PA << 8 <= ground_pa_q8 <= PRESSURE_MAX_PA << 8:
-            raise ValueError(f"ground pressure {ground_pa_q8 / 256:g} Pa is out of range")
+            raise ValueError(f"ground pressure {ground_pa_q8 >> 8} Pa is out of range")
         self.ground_pa_q8 = ground_pa_q8
-        ground = ground_pa_q8 / 256
-        self._table = tuple(
-            fx.from_float(altitude_exact(max(ground + d, 1.0), ground))
-            for d in range(
-                ALT_TABLE_FIRST_PA,
-                ALT_TABLE_FIRST_PA + (ALT_TABLE_LEN << ALT_TABLE_SHIFT),
-                1 << ALT_TABLE_SHIFT,
-            )
-        )
+        self._h0 = isa_height_q16(ground_pa_q8)
 
     def height_q16(self, pressure_pa: int) -> int:
         """Height (Q16 m, up positive) of an integer pressure in Pa."""
-        u = (pressure_pa << 8) - self.ground_pa_q8 - _FIRST_Q8
-        i = u >> _SEG_SHIFT
-        if i < 0:
-            i = 0
-        elif i > ALT_TABLE_LEN - 2:
-            i = ALT_TABLE_LEN - 2
-        t = self._table
-        h0 = t[i]
-        return fx.sat(h0 + (((t[i + 1] - h0) * (u - (i << _SEG_SHIFT)) + _SEG_ROUND) >> _SEG_SHIFT))
-
-
-@lru_cache(maxsize=16)
-def _table_for(ground_pa_q8: int) -> AltitudeTable:
-    return AltitudeTable(ground_pa_q8)
+        return fx.sat(isa_height_q16(pressure_pa << 8) - self._h0)
 
 
 def pressure_to_altitude(pressure_pa: int, ground_pa_q8: int) -> int:
     """Height above the ground reference (Q16 m, up positive) as the driver computes it, from
     an integer pressure (Pa) and the ground reference (Pa × 256)."""
-    return _table_for(ground_pa_q8).height_q16(pressure_pa)
+    return AltitudeTable(ground_pa_q8).height_q16(pressure_pa)
 
 
 # -- the driver ---------------------------------------------------------------------------------

@@ -116,8 +116,10 @@ from firmware_ref import fixed as fx
 from firmware_ref.drivers.base import Backoff, Health
 from firmware_ref.hal import HalError, Uart
 from firmware_ref.params import Params
+from firmware_ref.units import mm_to_q16
 from protocol import nmea, ubx
 from protocol.gnss import GnssParser
+from protocol.nmea import NmeaFramer
 from protocol.stream import DROP_REASONS
 
 __all__ = [
@@ -267,36 +269,30 @@ def fix_from_nav_pvt(msg: Any) -> GnssFix:
     )
 
 
-def _e7(degrees: float) -> int:
-    return math.floor(degrees * 1e7 + 0.5)
-
-
-def _mm(metres: float) -> int:
-    return math.floor(metres * 1000.0 + 0.5)
-
-
 def fix_from_nmea(gga: Any, rmc: Any = None) -> GnssFix:
-    """The fix in a decoded GGA sentence, with speed and course from an RMC of the same
-    epoch if given (``protocol.nmea`` sentences).
+    """The fix in a GGA sentence, with speed and course from an RMC of the same epoch if
+    given: sentences framed with ``protocol.nmea.NmeaFramer(numbers=False)``, their numbers
+    still text, read here as integers (``nmea.scaled``, ``nmea.angle_e7``): no float.
 
     GGA has no 2D/3D flag: a fix quality of 1, 2, 4 or 5 with an altitude and at least four
     satellites counts as 3D, with fewer as 2D; quality 6 is dead reckoning. An RMC with
     status V makes the fix invalid. Velocity: RMC speed over ground and course, north =
     speed·cos(course), east = speed·sin(course) in integer arithmetic (fixed-point sincos);
     NMEA has no vertical speed (0); without a course (the M8 leaves it empty when nearly
-    still) the horizontal velocity is 0. Text a receiver garbled (a lat of ``9999.9``)
-    reads as no position rather than raising.
+    still) the horizontal velocity is 0. A position a receiver garbled (a lat of ``9999.9``)
+    reads as no position; ValueError for a number field that is not an NMEA number (the
+    sentence is to be dropped, as a parser that converts numbers drops it).
     """
     f = gga.fields
     try:
-        lat = gga.latitude
-        lon = gga.longitude
+        lat = nmea.angle_e7(f.get("lat"), f.get("NS"))
+        lon = nmea.angle_e7(f.get("lon"), f.get("EW"))
     except ValueError:
         lat = lon = None
-    quality = f.get("quality") or 0
-    num_sv = f.get("numSV") or 0
-    alt = f.get("alt")
-    sep = f.get("sep")
+    quality = nmea.scaled(f.get("quality"), 0) or 0
+    num_sv = nmea.scaled(f.get("numSV"), 0) or 0
+    alt = nmea.scaled(f.get("alt"), 3)  # mm
+    sep = nmea.scaled(f.get("sep"), 3)
     has_position = lat is not None and lon is not None
     fix_ok = quality in _GGA_FIX_QUALITIES and has_position
     vn = ve = 0
@@ -305,13 +301,13 @@ def fix_from_nmea(gga: Any, rmc: Any = None) -> GnssFix:
     if rmc is not None:
         r = rmc.fields
         fix_ok = fix_ok and r.get("status") == "A"
-        speed = r.get("spd")
-        course = r.get("cog")
+        speed = nmea.scaled(r.get("spd"), 3)  # 0.001 knot
+        course = nmea.scaled(r.get("cog"), 2)  # 0.01°
         if speed is not None:
             vel_valid = True
             if course is not None:
-                speed_mm_s = fx.muldiv(math.floor(speed * 1000 + 0.5), 1852, 3600)  # knots
-                rad = fx.muldiv(math.floor(course * 100 + 0.5), fx.PI, 18000)  # Q16 rad
+                speed_mm_s = fx.muldiv(speed, 1852, 3600)
+                rad = fx.muldiv(course, fx.PI, 18000)  # Q16 rad
                 sin, cos = fx.sincos(rad)
                 vn = fx.mul(speed_mm_s, cos)
                 ve = fx.mul(speed_mm_s, sin)
@@ -334,10 +330,10 @@ def fix_from_nmea(gga: Any, rmc: Any = None) -> GnssFix:
         fix_type,
         fix_ok,
         num_sv,
-        _e7(lat) if has_position else 0,
-        _e7(lon) if has_position else 0,
-        _mm(alt) if alt is not None else 0,
-        _mm(alt + sep) if alt is not None and sep is not None else None,
+        lat if has_position else 0,
+        lon if has_position else 0,
+        alt if alt is not None else 0,
+        alt + sep if alt is not None and sep is not None else None,
         vn,
         ve,
         0,
@@ -351,30 +347,55 @@ def fix_from_nmea(gga: Any, rmc: Any = None) -> GnssFix:
     )
 
 
+# make_home's integer constants (computed once at import; int64 is enough for every product)
+_Q30 = 1 << 30
+_PI_Q30 = 3_373_259_426  # round(π · 2^30)
+_E2_Q30 = round(WGS84_E2 * _Q30)
+_A_MM = 6_378_137_000
+_A_1_E2_MM = round(WGS84_A * (1.0 - WGS84_E2) * 1000.0)  # the meridian radius at the equator
+# metres of arc per 1e-7° of radius, × 2^32 (Home's scale), per mm of radius, × 2^32
+_UNIT_Q32_PER_MM = round(math.radians(1e-7) * 2.0**32 / 1000.0 * 2.0**32)
+
+
+def _sin_cos_q30(x: int) -> tuple[int, int]:
+    """(sin x, cos x), Q30, of an angle x in [0, π/2] (Q30 rad): Taylor series to x^13 on
+    [0, π/4] (truncation below 1e-13) and the complement above it."""
+    quarter = _PI_Q30 >> 2
+    if x > quarter:
+        c, s = _sin_cos_q30((_PI_Q30 >> 1) - x)
+        return s, c
+    x2 = (x * x + (1 << 29)) >> 30
+    sin = cos = _Q30
+    for n in (156, 110, 72, 42, 20, 6):  # (2k)(2k+1): 1 − x²/6 · (1 − x²/20 · (…))
+        sin = _Q30 - ((x2 * sin) >> 30) // n
+    for n in (132, 90, 56, 30, 12, 2):  # (2k−1)(2k): 1 − x²/2 · (1 − x²/12 · (…))
+        cos = _Q30 - ((x2 * cos) >> 30) // n
+    return (x * sin) >> 30, cos
+
+
 def make_home(lat_e7: int, lon_e7: int, height_msl_mm: int, height_mm: int | None = None) -> Home:
     """The NED origin at a position (1e-7°, mm); ``height_mm`` above the ellipsoid refines
-    the radii (the MSL height is used when it is not known). Set-up only: floats here."""
+    the radii (the MSL height is used when it is not known). Integer arithmetic only (it
+    runs in the tick of the first fix): WGS-84's radii of curvature
+    M = a(1 − e²)/w³ and N = a/w, w = √(1 − e² sin²φ), from a Q30 sine and cosine."""
     for name, value, limit in (("lat_e7", lat_e7, _LAT_LIMIT), ("lon_e7", lon_e7, _LON_LIMIT)):
         if not isinstance(value, int) or not -limit <= value <= limit:
             raise ValueError(f"home {name} must be an integer within ±{limit}, not {value!r}")
-    phi = math.radians(lat_e7 * 1e-7)
-    w = math.sqrt(1.0 - WGS84_E2 * math.sin(phi) ** 2)
-    meridian = WGS84_A * (1.0 - WGS84_E2) / w**3
-    prime_vertical = WGS84_A / w
-    h = (height_mm if height_mm is not None else height_msl_mm) / 1000.0
-    unit = math.radians(1e-7) * 2.0**32  # one 1e-7° of arc per metre of radius, × 2^32
+    phi = abs(lat_e7) * _PI_Q30 // 1_800_000_000  # |φ|, Q30 rad (sin² and cos are even)
+    sin, cos = _sin_cos_q30(phi)
+    w = math.isqrt((_Q30 - ((_E2_Q30 * ((sin * sin) >> 30)) >> 30)) << 30)  # Q30
+    inv_w = (1 << 60) // w  # Q30, 1..1.0034
+    inv_w3 = (((inv_w * inv_w) >> 30) * inv_w) >> 30
+    h = height_mm if height_mm is not None else height_msl_mm
+    meridian_mm = ((_A_1_E2_MM * inv_w3) >> 30) + h
+    prime_mm = ((((_A_MM * inv_w) >> 30) + h) * cos) >> 30  # the parallel's radius
     return Home(
         lat_e7,
         lon_e7,
         height_msl_mm,
-        round((meridian + h) * unit),
-        round((prime_vertical + h) * math.cos(phi) * unit),
+        (meridian_mm * _UNIT_Q32_PER_MM + (1 << 31)) >> 32,
+        (prime_mm * _UNIT_Q32_PER_MM + (1 << 31)) >> 32,
     )
-
-
-def mm_to_q16(mm: int) -> int:
-    """Millimetres (or mm/s) to Q16 metres: mm · 2^16 / 1000 = mm · 8192 / 125, truncated."""
-    return fx.muldiv(mm, 8192, 125)
 
 
 def ned_from_fix(fix: GnssFix, home: Home) -> tuple[int, int, int]:
@@ -411,7 +432,8 @@ class NeoM8:
 
     See the module docstring for the handshake, the fixes, the outputs and the health
     rules. ``stats`` counts: ``bytes``, ``frames_ubx``, ``frames_nmea``, ``nav_pvt``,
-    ``nmea_fixes``, ``no_fix`` (unusable fixes), ``fix_lost``, ``fix_timeouts``,
+    ``nmea_fixes``, ``nmea_malformed`` (a GGA whose number fields are not numbers),
+    ``no_fix`` (unusable fixes), ``fix_lost``, ``fix_timeouts``,
     ``probes``, ``probe_ok``, ``probe_cycles``, ``fallback`` (NMEA fallback entered),
     ``acks``, ``naks``, ``stray_acks``, ``timeouts``, ``retries``, ``steps_failed``,
     ``switch_acked``, ``switch_unacked``, ``baud_refused``, ``baud_switches``,
@@ -459,7 +481,7 @@ class NeoM8:
         #: The configuration messages after the baud handshake, (name, frame), in order.
         self.steps: tuple[tuple[str, bytes], ...] = tuple(steps)
         self._plan: list[tuple[str, bytes]] = list(steps)
-        self._parser = GnssParser()
+        self._parser = GnssParser(nmea=NmeaFramer(numbers=False))  # no float in the tick
         self._backoff = Backoff(1_000, 100_000)
 
         # outputs
@@ -587,8 +609,13 @@ class NeoM8:
             rmc = self._rmc
             if rmc is not None and rmc.fields.get("time") != msg.fields.get("time"):
                 rmc = None
+            try:
+                fix = fix_from_nmea(msg, rmc)
+            except ValueError:
+                self.stats["nmea_malformed"] += 1  # a number field that is not a number
+                return
             self.stats["nmea_fixes"] += 1
-            self._on_fix(fix_from_nmea(msg, rmc), now, self._slow_timeout)
+            self._on_fix(fix, now, self._slow_timeout)
         elif name == "TXT" and msg.fields.get("msgType") == 0:
             self.stats["receiver_errors"] += 1
 

@@ -69,6 +69,7 @@ from firmware_ref.drivers.neo_m8 import (
 )
 from firmware_ref.params import PARAMS
 from protocol.gnss import GnssParser
+from protocol.nmea import NmeaFramer
 from protocol.stream import DROP_REASONS
 from sim_bridge.logs.cqlog import BaudEvent, Event, I2cEvent, LogReader, UartEvent, route
 
@@ -386,8 +387,8 @@ class GnssDecoder:
 
     def __init__(self) -> None:
         self.stats: Counter[str] = Counter()
-        self.rx = GnssParser()
-        self.tx = GnssParser()
+        self.rx = GnssParser(nmea=NmeaFramer(numbers=False))  # as the driver frames it
+        self.tx = GnssParser(nmea=NmeaFramer(numbers=False))
         self.home: Home | None = None
         self.baud: int | None = None
         self._rmc: Any = None
@@ -431,7 +432,12 @@ class GnssDecoder:
                 rmc = self._rmc
                 if rmc is not None and rmc.fields.get("time") != msg.fields.get("time"):
                     rmc = None
-                record = self._fix("GGA", fix_from_nmea(msg, rmc), t)
+                try:
+                    fix = fix_from_nmea(msg, rmc)
+                except ValueError:
+                    self.stats["nmea_malformed"] += 1
+                    continue
+                record = self._fix("GGA", fix, t)
                 record["talker"] = msg.talker
                 record["with_rmc"] = rmc is not None
                 out.append(record)

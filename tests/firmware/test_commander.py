@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from firmware_ref import fixed as fx
+from firmware_ref import units
 from firmware_ref.commander import (
     BATTERY_UNMONITORED,
     FLEET_RESULT,
@@ -36,6 +37,18 @@ from firmware_ref.params import Params
 from protocol import fleet
 
 Q = fx.from_float
+
+
+def QM(x: float) -> int:
+    """An SI length or speed as the commander takes it: through whole mm, as the radio."""
+    return units.mm_to_q16(units.si_to_mm(x))
+
+
+def QR(x: float) -> int:
+    """An SI angle as the commander takes it: through whole centidegrees."""
+    return units.cdeg_to_q16(units.si_to_cdeg(x))
+
+
 P = Params()
 HOVER = Q(P.hover_throttle)
 CUT = Q(P["cmd.motor_cut_alt"])
@@ -866,7 +879,8 @@ def test_goto_setpoint_agrees_with_the_float_twin_over_random_segments():
         speed = rnd.uniform(0.5, 10)
         assert r.c.goto(*p1, speed=speed) is Result.ACCEPTED
         t0 = r.t
-        q1 = tuple(m(Q(x)) for x in p1)
+        q1 = tuple(m(QM(x)) for x in p1)
+        speed = m(QM(speed))  # the speed the commander takes (whole mm/s)
         while True:
             # random tick lengths, as a late scheduler would produce
             r.dt = rnd.choice([10 * MS, 20 * MS, 37 * MS, 100 * MS, 250 * MS])
@@ -880,7 +894,7 @@ def test_goto_setpoint_agrees_with_the_float_twin_over_random_segments():
             worst_ratio = max(worst_ratio, err / bound)
             if (r.t - t0) / S > dur + 1:
                 break
-        assert (sp.pos_n, sp.pos_e, sp.pos_d) == tuple(Q(x) for x in p1)  # ends exactly there
+        assert (sp.pos_n, sp.pos_e, sp.pos_d) == tuple(QM(x) for x in p1)  # ends exactly there
     assert worst_ratio <= 1.0, worst_ratio
 
 
@@ -1045,7 +1059,7 @@ def test_goto_yaw_and_speed():
     r = rig_in("HOLD")
     assert r.c.goto(4.0, 3.0, -2.0, yaw=-1.0, speed=2.5) is Result.ACCEPTED
     sp = r.tick()
-    assert sp.yaw == Q(-1.0)
+    assert sp.yaw == QR(-1.0) == units.cdeg_to_q16(-5730)  # −57.30°
     assert math.hypot(m(sp.vel_n), m(sp.vel_e)) == pytest.approx(2.5, abs=1e-4)
     assert (m(sp.vel_n), m(sp.vel_e)) == pytest.approx((2.0, 1.5), abs=1e-4)
     r.until(lambda sp: sp.vel_n == 0, 5)

@@ -8,6 +8,7 @@ that the stages are wired the right way round; the full plant comes with the SIL
 
 import math
 import random
+from types import SimpleNamespace
 
 import pytest
 
@@ -125,11 +126,47 @@ def test_takeoff_hold_goto_land(ready):
     assert fw.setpoint.mode in (Mode.LANDED, Mode.DISARMED)
 
 
-def test_rate_groups_run_at_their_rates(ready):
-    fw, _, t = ready
-    assert t == 1000 and fw.scheduler.ticks == 1000
-    runs = {name: fw.scheduler.runs(name) for name in fw.scheduler.groups}
-    assert runs == {"fast": 1000, "attitude": 500, "control": 100, "link": 50, "slow": 10}
+STAGES = ("radio", "acquire", "estimate_attitude", "estimate_position", "decide", "control",
+          "output")  # fmt: skip
+
+
+def stages_run(overrides: dict, ticks: int) -> list[list[str]]:
+    """The stages ``Firmware.tick`` called on each of ``ticks`` ticks (each stage replaced by a
+    recorder; a radio and drivers present so that the fast group has work)."""
+    fw = Firmware(Params(overrides))
+    log: list[list[str]] = []
+
+    def recorder(name):
+        return lambda *args: log[-1].append(name)
+
+    for name in STAGES[1:]:
+        setattr(fw, name, recorder(name))
+    fw.radio = SimpleNamespace(update=recorder("radio"))  # type: ignore[assignment]
+    fw.drivers = SimpleNamespace()  # type: ignore[assignment]
+    for k in range(ticks):
+        log.append([])
+        fw.tick(k * fw.scheduler.tick_us)
+    return log
+
+
+@pytest.mark.parametrize(
+    ("overrides", "every", "first"),
+    [
+        ({}, (1, 1, 2, 10, 100, 10, 20), (0, 0, 1, 2, 4, 2, 3)),
+        (
+            {"sched.fast_hz": 500, "sched.control_hz": 200, "sched.slow_hz": 20},
+            (2, 2, 2, 5, 50, 5, 20),
+            (0, 0, 1, 2, 4, 2, 3),
+        ),
+    ],
+)
+def test_each_stage_runs_in_its_rate_group(overrides, every, first):
+    log = stages_run(overrides, 1000)
+    for stage, period, phase in zip(STAGES, every, first, strict=True):
+        ticks = [k for k, ran in enumerate(log) if stage in ran]
+        assert ticks == list(range(phase, 1000, period)), stage
+    for ran in log:  # the pipeline's order within a tick
+        assert ran == sorted(ran, key=STAGES.index)
 
 
 def test_the_firmware_is_deterministic():

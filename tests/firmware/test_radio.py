@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 from firmware_ref import fixed as fx
 from firmware_ref import radio as rd
+from firmware_ref import units
 from firmware_ref.commander import LINK_NEVER, Failsafe, Mode, Result
 from firmware_ref.drivers.base import Health
 from firmware_ref.drivers.neo_m8 import GnssFix, make_home
@@ -510,7 +511,7 @@ def fake_firmware(commander) -> SimpleNamespace:
     )
 
 
-def test_fleet_arguments_become_the_commanders_si_arguments():
+def test_fleet_arguments_become_the_commanders_integer_arguments():
     c = RecordingCommander()
     fw = fake_firmware(c)
     radio = FakeRadio([])
@@ -538,28 +539,23 @@ def test_fleet_arguments_become_the_commanders_si_arguments():
         radio.inbox.append(RadioFrame(GS_MAC, gs.packet(cmd), -50))
     ep.update(1000, fw)
     gs.hear(radio.take(), 1000)
+    mm, cdeg = units.mm_to_q16, units.cdeg_to_q16  # the GNSS path's integer conversions
     expect = [
-        ("takeoff", 2.5),
-        ("goto", 1.234, -5.678, -3.0, math.pi / 2, 0.75),
-        ("goto", -0.001, 0.002, -0.003, None, None),
-        ("goto", 0.0, 0.0, -1.0, -math.pi, 0.001),
+        ("takeoff_q16", 163_840),  # 2.5 m
+        ("goto_q16", mm(1234), mm(-5678), mm(-3000), 102_943, 49_152),  # π/2 rad, 0.75 m/s
+        ("goto_q16", -65, 131, -196, None, None),  # 1 mm is 65.536 LSB: truncated toward 0
+        ("goto_q16", 0, 0, -65_536, -cdeg(18000), 65),
         ("arm",),
         ("disarm",),
         ("land",),
         ("abort",),
-        ("upload_mission", [(1.0, -2.0, -3.0), (0.001, 0.0, -1.5)], 1.25, True),
-        ("upload_mission", [], None, False),
+        ("upload_mission_q16", [(65_536, -131_072, -196_608), (65, 0, -98_304)], 81_920, True),
+        ("upload_mission_q16", [], None, False),
         ("start_uploaded", fleet.MISSION_RESUME),
         ("start_uploaded", 2),
     ]
-    assert [c[0] for c in c.calls] == [e[0] for e in expect]
-    for got, want in zip(c.calls, expect, strict=True):
-        assert len(got) == len(want)
-        for g, w in zip(got[1:], want[1:], strict=True):
-            if isinstance(w, list):
-                assert [tuple(x) for x in g] == [pytest.approx(x, rel=1e-12) for x in w]
-                continue
-            assert g is w is None or g == pytest.approx(w, rel=1e-12), (got, want)
+    assert cdeg(18000) == fx.PI and mm(1234) == 80_871  # 1234 · 8192 / 125 = 80871.4
+    assert c.calls == expect
     assert [a.result for a in gs.acks.values()] == [fleet.ACCEPTED] * 13
 
 

@@ -8,7 +8,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from firmware_ref import fixed as fx
-from firmware_ref.sticks import StickCurve
+from firmware_ref.sticks import POINTS, StickCurve, rate_curve_q16
 from protocol import msp
 from protocol.betaflight_rates import (
     DEFAULT_RATES,
@@ -140,3 +140,23 @@ def test_beyond_the_curves_reach_the_inverse_stops_where_the_curve_does():
     x = curve.invert(fx.ONE) / fx.ONE  # full rate asked: only 400 of 670 °/s exist
     assert x == pytest.approx(x_limit, abs=1e-4) and r.setpoint(x) == pytest.approx(400, abs=0.1)
     assert StickCurve.linear().invert(-fx.ONE // 4) == -fx.ONE // 4
+
+
+@given(axis_rates(), st.integers(-fx.ONE, fx.ONE))
+def test_the_firmwares_integer_curve_follows_betaflights_float_one(rates, x):
+    """rate_curve_q16 (integer arithmetic, in the tick) against applyRates in floats: within
+    0.1 % (+0.02 °/s) anywhere, and the stick table it builds within 5e-4 of full stick."""
+    exact = rates.curve(x / fx.ONE)
+    assert rate_curve_q16(rates, x) / fx.ONE == pytest.approx(exact, rel=1e-3, abs=0.02)
+    full = rates.max_rate
+    if full > 0:
+        table = StickCurve.rate(rates).table
+        i = abs(x) * POINTS // fx.ONE
+        running = max(rates.curve(k / POINTS) for k in range(i + 1)) / full
+        assert table[i] / fx.ONE == pytest.approx(running, abs=5e-4)
+
+
+def test_the_default_curve_in_integers():
+    r = AxisRates()  # ACTUAL 70 °/s centre, 670 °/s full stick
+    assert rate_curve_q16(r, fx.ONE) == 670 << 16
+    assert rate_curve_q16(r, fx.ONE // 2) == (35 << 16) + 600 * (fx.ONE // 4)  # 70x + 600x²

@@ -25,6 +25,7 @@ import json
 import math
 import random
 from collections import Counter
+from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
 
 import pytest
@@ -1199,3 +1200,48 @@ def test_layout_table_matches_pynmeagps_names():
                 if kind == "s":
                     assert theirs not in (pyn.IN, pyn.DE), (name, field)
     assert set(LAYOUTS) == {"GGA", "GLL", "GNS", "GSA", "GSV", "RMC", "TXT", "VTG", "ZDA"}
+
+
+# -- integer readings (the firmware's framer: numbers=False) --------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(-(10**9), 10**9),
+    st.integers(0, 9),
+    st.integers(0, 9),
+)
+def test_scaled_reads_a_decimal_as_decimal_rounding_would(mantissa, decimals, places):
+    text = f"{Decimal(mantissa).scaleb(-decimals):f}"
+    exact = Decimal(text).scaleb(places).quantize(Decimal(1), rounding=ROUND_HALF_UP)
+    assert nmea.scaled(text, places) == int(exact)
+
+
+@pytest.mark.parametrize("text", ["nan", "inf", "1e3", "1_0", " 1", "1 ", "+", ".", "--1", "1.2.3"])
+def test_scaled_refuses_what_is_not_an_nmea_number(text):
+    with pytest.raises(ValueError, match="not an NMEA number"):
+        nmea.scaled(text, 2)
+    assert nmea.scaled("", 2) is None and nmea.scaled(None, 2) is None
+    assert nmea.scaled("+8", 0) == 8 and nmea.scaled("-.5", 0) == -1 and nmea.scaled("7.", 1) == 70
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 179), st.integers(0, 59_99999), st.sampled_from("NSEW"))
+def test_angle_e7_is_degrees_in_integers(whole, minutes_e5, hemisphere):
+    if hemisphere in "NS":
+        whole %= 90
+    width = 2 if hemisphere in "NS" else 3
+    text = f"{whole:0{width}d}{minutes_e5 // 100000:02d}.{minutes_e5 % 100000:05d}"
+    assert nmea.angle_e7(text, hemisphere) == round(nmea.degrees(text, hemisphere) * 1e7)
+
+
+def test_the_text_framer_keeps_every_number_as_text():
+    data = nmea.build("GN", "GGA", time="092725.00", lat="4717.11399", NS="N",
+                      lon="00833.91590", EW="E", quality=1, numSV=8, HDOP=1.01, alt=499.6,
+                      sep=48.0)  # fmt: skip
+    typed, text = nmea.decode(data), nmea.decode(data, numbers=False)
+    assert typed.fields["alt"] == 499.6 and text.fields["alt"] == "499.6"
+    assert text.fields["numSV"] == "08" and text.fields["HDOP"] == "1.01"
+    assert not any(isinstance(v, float) for v in text.fields.values())
+    assert [m.fields for m in nmea.NmeaParser(numbers=False).feed(data)] == [text.fields]
+    assert nmea.scaled(text.fields["alt"], 3) == 499_600

@@ -9,6 +9,7 @@ import statistics
 import pytest
 
 from firmware_ref import fixed as fx
+from firmware_ref.drivers import ms5611 as ms
 from firmware_ref.drivers.base import Health
 from firmware_ref.drivers.ms5611 import (
     ALT_TABLE_FIRST_PA,
@@ -241,19 +242,18 @@ def test_altitude_exact_inverts_the_simulated_atmosphere(ground_msl):
 @pytest.mark.parametrize(
     ("ground_pa", "flight_mm", "table_mm"),
     [
-        (50_000, 2.0, 10.0),  # 5.5 km above sea level: the table's far end is 7 km up
-        (70_000, 1.0, 2.5),
-        (89_874.4375, 0.6, 1.0),  # the simulated field, 1000 m
-        (101_325, 0.6, 1.0),
-        (110_000, 0.6, 1.0),
+        (50_000, 0.3, 2.0),  # 5.5 km above sea level: p0 − 32768 Pa is 7 km up
+        (70_000, 0.2, 0.5),
+        (89_874.4375, 0.15, 0.2),  # the simulated field, 1000 m
+        (101_325, 0.15, 0.2),
+        (110_000, 0.15, 0.2),
     ],
 )
 def test_altitude_table_error_against_the_exact_formula(ground_pa, flight_mm, table_mm):
     q8 = round(ground_pa * 256)
     ground = q8 / 256
     table = AltitudeTable(q8)
-    lo = ground + ALT_TABLE_FIRST_PA
-    hi = lo + ((ALT_TABLE_LEN - 1) << ALT_TABLE_SHIFT)
+    lo, hi = ground - 32768, ground + 8192  # about +3170..−640 m at sea level
     worst_flight = worst_table = 0.0
     for p in range(max(math.ceil(lo), 1000), math.floor(hi) + 1):
         exact = altitude_exact(p, ground)
@@ -263,6 +263,18 @@ def test_altitude_table_error_against_the_exact_formula(ground_pa, flight_mm, ta
             worst_flight = max(worst_flight, err)
     assert worst_flight < flight_mm / 1000  # −100..+1000 m relative
     assert worst_table < table_mm / 1000
+
+
+def test_the_start_up_table_is_the_icao_atmosphere_over_the_sensor_range():
+    # ICAO standard atmosphere (Doc 7488): 0 m at 101325 Pa, 1000 m at 89874.6 Pa, 5000 m at
+    # 54019.9 Pa, 11000 m at 22632.1 Pa (the tropopause, where this formula ends)
+    top = ALT_TABLE_FIRST_PA + ((ALT_TABLE_LEN - 1) << ALT_TABLE_SHIFT)
+    assert ALT_TABLE_FIRST_PA <= 1000 and top >= 120_000
+    for pa, metres in ((101_325, 0.0), (89_874.6, 1000.0), (54_019.9, 5000.0), (22_632.1, 11_000)):
+        assert ms.isa_height_q16(round(pa * 256)) / Q16 == pytest.approx(metres, abs=0.05)
+    # the ground's own pressure is exactly 0 m up, wherever the ground is
+    for pa in (1000, 50_000, 89_874, 101_325, 120_000):
+        assert AltitudeTable(pa << 8).height_q16(pa) == 0
 
 
 def test_altitude_table_is_monotonic_and_total_over_the_sensor_range():

@@ -347,10 +347,15 @@ def tpv_reports():
     return reports
 
 
+def text_sentence(data: bytes):
+    """A sentence as the driver frames it: numbers kept as text."""
+    return nmea.decode(data, numbers=False)
+
+
 def test_fix_from_nmea_matches_gpsd_on_the_bn880_capture():
     reports = tpv_reports()
     rmc, checked = None, 0
-    for msg in NmeaParser().feed((DATA / "neo-m8n.log").read_bytes()):
+    for msg in NmeaParser(numbers=False).feed((DATA / "neo-m8n.log").read_bytes()):
         if msg.name == "RMC":
             rmc = msg
         elif msg.name == "GGA":
@@ -374,7 +379,7 @@ def test_fix_from_nmea_matches_gpsd_on_the_bn880_capture():
 
 def test_fix_from_nmea_cross_checked_with_pynmeagps():
     def check(gga_text, rmc_text):
-        gga, rmc = nmea.decode(gga_text), nmea.decode(rmc_text)
+        gga, rmc = nmea.decode(gga_text, numbers=False), nmea.decode(rmc_text, numbers=False)
         ref_gga = NMEAReader.parse(gga_text.decode())
         ref_rmc = NMEAReader.parse(rmc_text.decode())
         fix = fix_from_nmea(gga, rmc)
@@ -456,9 +461,9 @@ def test_fix_from_nmea_cross_checked_with_pynmeagps():
 
 
 def test_nmea_without_fix_or_with_void_rmc_is_not_usable():
-    no_fix = nmea.decode(nmea.build("GN", "GGA", time="000001.00", quality=0, numSV=0))
+    no_fix = text_sentence(nmea.build("GN", "GGA", time="000001.00", quality=0, numSV=0))
     assert fix_from_nmea(no_fix).fix_type == 0 and not fix_from_nmea(no_fix).usable
-    gga = nmea.decode(
+    gga = text_sentence(
         nmea.build(
             "GN",
             "GGA",
@@ -473,8 +478,8 @@ def test_nmea_without_fix_or_with_void_rmc_is_not_usable():
         )
     )
     assert fix_from_nmea(gga).fix_type == 2 and not fix_from_nmea(gga).usable  # 3 SVs: 2D
-    void = nmea.decode(nmea.build("GN", "RMC", time="000001.00", status="V", posMode="N"))
-    good = nmea.decode(
+    void = text_sentence(nmea.build("GN", "RMC", time="000001.00", status="V", posMode="N"))
+    good = text_sentence(
         nmea.build(
             "GN",
             "GGA",
@@ -489,7 +494,7 @@ def test_nmea_without_fix_or_with_void_rmc_is_not_usable():
         )
     )
     assert fix_from_nmea(good).usable and not fix_from_nmea(good, void).usable
-    garbled = nmea.decode(
+    garbled = text_sentence(
         nmea.build(
             "GN",
             "GGA",

@@ -710,8 +710,9 @@ def test_config_errors_name_the_value():
 # (pre-optimisation) implementation of VirtualF411.step. The plant, firmware_ref's PIDs,
 # estimator and mixer, and protocol.msp feed into it too: when one of them changes on
 # purpose, check the flight still passes the other tests here, then record the new value.
-# 4.5: acc LPF, angle via the curve; issue 14: the rigid-body plant and 0.0278 N/(m/s) drag
-CLOSED_LOOP_DIGEST = "4cdbf85eee35ceac7b72b1a0b27c303c"
+# 4.5: acc LPF, angle via the curve; issue 14: the rigid-body plant and 0.0278 N/(m/s) drag,
+# then the contact substeps' onset cuts (239b18a: the flight's touchdown on the ground)
+CLOSED_LOOP_DIGEST = "065181a5d2c1efdaec6d567a1e5045a4"
 
 
 def closed_loop_digest():
