@@ -29,7 +29,10 @@ Automatic transitions: TAKEOFF → HOLD when the ramp has reached the target and
 is within ``cmd.waypoint_radius`` of it vertically; MISSION → HOLD after the last waypoint;
 LANDING/FAILSAFE descending → LANDED on landed detection; ABORT → DISARMED when the
 estimated altitude is below ``cmd.motor_cut_alt`` (motors cut) or on landed detection;
-ARMED/LANDED → DISARMED after ``cmd.auto_disarm_ms`` on the ground.
+ARMED/LANDED → DISARMED after ``cmd.auto_disarm_ms`` on the ground. HOLD, GOTO, MISSION and
+a holding FAILSAFE → LANDED when the drone is stuck on the ground (after a drop or a crash:
+no vertical speed, below half ``cmd.min_alt``, the setpoint above, thrust not low, for
+``cmd.landed_time_ms``), so it stops commanding throttle into the ground.
 
 Results and the fleet ACK codes (``int(result)`` *is* the ACK result code)
 ------------------------------------------------------------------------
@@ -211,6 +214,8 @@ class Mode(IntEnum):
 GROUND_MODES = frozenset({Mode.DISARMED, Mode.ARMED, Mode.LANDED})
 FLYING_MODES = frozenset(set(Mode) - GROUND_MODES)
 _FAILSAFE_ELIGIBLE = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.GOTO, Mode.MISSION})
+# modes whose setpoint is in the air: stuck on the ground there is a landing (_grounded)
+_GROUNDABLE = frozenset({Mode.HOLD, Mode.GOTO, Mode.MISSION, Mode.FAILSAFE})
 
 
 class Result(IntEnum):
@@ -460,6 +465,7 @@ class Commander:
         "_gnss_timeout_us",
         "_goto_speed_max",
         "_goto_speed_min",
+        "_grounded_since",
         "_have_state",
         "_health",
         "_land_rate",
@@ -579,6 +585,7 @@ class Commander:
         self._link_lost = False
         self._cmd_link_us = LINK_NEVER
         self._landed_since: int | None = None
+        self._grounded_since: int | None = None
         self._sp_n = self._sp_e = self._sp_d = self._sp_yaw = 0
         self._motion = _STILL
         self._rate = 0
@@ -986,6 +993,7 @@ class Commander:
         self._mode = mode
         self._mode_since = self._now
         self._landed_since = None
+        self._grounded_since = None
         if mode is not Mode.FAILSAFE:
             self._fs = Failsafe.NONE
         if mode in GROUND_MODES:
@@ -1085,6 +1093,24 @@ class Commander:
         if self._landed_since is None:
             self._landed_since = now
         return now - self._landed_since >= self._landed_time_us
+
+    def _grounded(self, now: int) -> bool:
+        """Stuck on the ground in a mode that should be flying (a drop, a crash, motors
+        that do not lift): no vertical speed, below half ``cmd.min_alt``, the setpoint more
+        than ``cmd.waypoint_radius`` above, and the thrust not low (the landing's own
+        detection), for ``cmd.landed_time_ms``. The horizontal speed is not asked: after a
+        crash the FC's attitude, and with it the horizontal estimate, can take seconds to
+        settle while the drone lies still."""
+        s = self._landed_speed
+        still = -s < self._est_vd < s
+        low = self._est_d > -(self._min_alt >> 1)
+        wants_up = self._sp_d < self._est_d - self._radius
+        if not (still and low and wants_up and self._thrust >= self._landed_thrust):
+            self._grounded_since = None
+            return False
+        if self._grounded_since is None:
+            self._grounded_since = now
+        return now - self._grounded_since >= self._landed_time_us
 
     def _enter_failsafe(self, cause: Failsafe) -> None:
         escalation = self._mode is Mode.FAILSAFE
@@ -1186,6 +1212,8 @@ class Commander:
             now - self._mode_since >= self._auto_disarm_us
         ):
             self._set_mode(Mode.DISARMED)
+        if self._mode in _GROUNDABLE and self._motion != _DESCEND and self._grounded(now):
+            self._set_mode(Mode.LANDED)  # motors cut; DISARMED after cmd.auto_disarm_ms
 
         # Failsafes
         m = self._mode

@@ -391,6 +391,7 @@ class AltitudeFilter:
     """
 
     __slots__ = (
+        "_boost32",
         "_dt32",
         "_kp32",
         "_kv32",
@@ -408,6 +409,14 @@ class AltitudeFilter:
         dt = dt_us * 1e-6
         self._kp32 = _coef32(min(1.0, params["est.alt_k_pos"] * dt))
         self._kv32 = _coef32(min(1.0, params["est.alt_k_vel"] * dt))
+        # the gains while re-converging after an impact (firmware_ref.impact): the error
+        # dynamics s² + k_pos·s + k_vel sped up est.impact_boost times at the same damping
+        # (k_pos × b, k_vel × b²; raising both by b would leave a slow, overdamped mode)
+        b = params["est.impact_boost"]
+        self._boost32 = (
+            _coef32(min(1.0, params["est.alt_k_pos"] * b * dt)),
+            _coef32(min(1.0, params["est.alt_k_vel"] * b * b * dt)),
+        )
         self._max_steps = max(1, MAX_CORRECTION_GAP_US // dt_us)
         self.reset()
 
@@ -420,8 +429,18 @@ class AltitudeFilter:
         self.vz = 0
         self.initialised = False
 
-    def update(self, acc_down: int, z_baro: int | None = None) -> tuple[int, int]:
-        """One step with a_D (Q16 m/s²) and, when a new sample came, z_baro (Q16 m); → (z, v_z)."""
+    def stop(self) -> None:
+        """Zero the vertical velocity (an impact stopped the vehicle, as far as the filter
+        can know; firmware_ref.impact)."""
+        self._v32 = 0
+        self.vz = 0
+
+    def update(
+        self, acc_down: int, z_baro: int | None = None, boost: bool = False
+    ) -> tuple[int, int]:
+        """One step with a_D (Q16 m/s²) and, when a new sample came, z_baro (Q16 m); → (z, v_z).
+        ``boost``: the barometer's correction ``est.impact_boost`` times faster (k_pos × b,
+        k_vel × b², the same damping), while re-converging after an impact."""
         dt32 = self._dt32
         v = self._v32
         v_new = v + ((acc_down * dt32 + _RND) >> 16)
@@ -432,8 +451,9 @@ class AltitudeFilter:
         if z_baro is not None:
             if self.initialised:
                 e = _sat((((z_baro << 16) - z) + _RND) >> 16)
-                gp = self._kp32 * n
-                gv = self._kv32 * n
+                kp, kv = self._boost32 if boost else (self._kp32, self._kv32)
+                gp = kp * n
+                gv = kv * n
                 z += (e * (gp if gp < _COEF_MAX else _COEF_MAX) + _RND) >> 16
                 v_new += (e * (gv if gv < _COEF_MAX else _COEF_MAX) + _RND) >> 16
             else:

@@ -44,6 +44,7 @@ from firmware_ref.fc_link import FAULT_BITS as FC_FAULT_BITS
 from firmware_ref.fc_link import MspFcLink
 from firmware_ref.fc_mavlink import MavlinkFcLink
 from firmware_ref.hal import Nvs, Radio, Uart
+from firmware_ref.impact import ESTIMATOR_RESET, IMPACT_DETECTED, ImpactMonitor
 from firmware_ref.params import Params
 from firmware_ref.radio import RadioEndpoint
 from firmware_ref.scheduler import Scheduler
@@ -53,6 +54,7 @@ FC_PROTOCOLS = ("msp", "mavlink")
 STAGE_GROUPS = ("fast", "attitude", "control", "link", "slow")  # the rate groups tick() runs
 
 BARO_FAULT = HEALTH_BITS["BARO_FAULT"]
+IMPACT_BITS = IMPACT_DETECTED | ESTIMATOR_RESET
 
 __all__ = ["FcCommand", "Firmware", "SensorHal", "Sensors"]
 
@@ -175,6 +177,8 @@ class Firmware:
         self._throttle = 0
         self._roll_sp = self._pitch_sp = 0
         self.drivers = None if hal is None else SensorDrivers(hal, p)
+        self.impact = ImpactMonitor(p)
+        self._acc_lsb: int | None = None
         self._seq = [0, 0, 0]
         # which groups run on each tick of the schedule's cycle (sched.*_hz, phases)
         self._due = [tuple(s.due(name, k) for name in STAGE_GROUPS) for k in range(s.cycle)]
@@ -186,12 +190,11 @@ class Firmware:
         if fast:
             if self.radio is not None:  # fleet commands in, ACKs and telemetry out
                 self.radio.update(now_us, self)
-            if self.drivers is not None or self.fc_link is not None:
-                self.acquire(now_us)
+            self.acquire(now_us)
         if attitude:
             self.estimate_attitude()
         if control:
-            self.estimate_position()
+            self.estimate_position(now_us)
         if slow:
             self.decide(now_us)
         if control:
@@ -205,10 +208,15 @@ class Firmware:
 
     def acquire(self, now_us: int) -> None:
         """Read the FC link; advance the sensor drivers; copy each new measurement into
-        ``sensors``."""
-        d, m, seq = self.drivers, self.sensors, self._seq
-        if self.fc_link is not None:
-            self.fc_link.receive(now_us, m)
+        ``sensors``; look for an impact in the specific force."""
+        d, m, seq, fc = self.drivers, self.sensors, self._seq, self.fc_link
+        if fc is not None:
+            fc.receive(now_us, m)
+            lsb = getattr(fc, "acc_lsb_per_g", None)
+            if lsb != self._acc_lsb:  # the FC's accelerometer range, once its scale is known
+                self._acc_lsb = lsb
+                self.impact.set_range(None if not lsb else fx.muldiv(32767, self._gravity, lsb))
+        self.impact.sample(now_us, m.ax, m.ay, m.az)
         if d is None:
             return
         d.update(now_us)
@@ -233,9 +241,15 @@ class Firmware:
         else:
             self.attitude.update(m.p, m.q, m.r, m.ax, m.ay, m.az)
 
-    def estimate_position(self) -> None:
-        m, att, st = self.sensors, self.attitude, self.state
+    def estimate_position(self, now_us: int = 0) -> None:
+        m, att, st, impact = self.sensors, self.attitude, self.state, self.impact
         acc_n, acc_e, acc_d = accel_ned_tilt(att.tilt, att.yaw, m.ax, m.ay, m.az, self._gravity)
+        if impact.began():  # the impact stopped the vehicle: vertically now, N/E at the next fix
+            self.altitude.stop()
+            m.acc_contact = True
+        reconverging = impact.reconverging(now_us)
+        if reconverging:  # no spike, bounce or ringing integrated: the barometer leads
+            acc_n = acc_e = acc_d = 0
         baro = None
         if m.baro_new:
             baro, m.baro_new = m.baro_z, False
@@ -243,7 +257,7 @@ class Firmware:
             # no barometer: the altitude from the GNSS fixes, so a failsafe landing still
             # knows where the ground is
             baro = m.gnss_d if m.gnss_new and m.gnss_ok else None
-        st.pos_d, st.vel_d = self.altitude.update(acc_d, baro)
+        st.pos_d, st.vel_d = self.altitude.update(acc_d, baro, reconverging)
         fix = vel = None
         if m.gnss_new:
             m.gnss_new = False
@@ -265,6 +279,7 @@ class Firmware:
             st.health = (m.health & ~SensorDrivers.FAULT_BITS) | self.drivers.faults()
         if self.fc_link is not None:
             st.health = (st.health & ~FC_FAULT_BITS) | self.fc_link.faults(now_us)
+        st.health = (st.health & ~IMPACT_BITS) | self.impact.faults(now_us)
         st.gnss_ok = m.gnss_ok
         st.link_rx_us = m.link_rx_us
         st.thrust = self._throttle

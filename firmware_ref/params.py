@@ -143,6 +143,11 @@ _ALL = [
     _p("est.comp_small_angle", False, "bool", 0, 1, "eq. D.2, appendix C: φ̇ = p, θ̇ = q"),
     _p("est.mag_declination", 0.0, "rad", -math.pi, math.pi, "site-dependent (east +)"),
     _p("est.pos_k_gnss_vel", 1.0, "1/s", 0.0, 100.0, "chosen: NAV-PVT velocity term (0 = off)"),
+    # impacts (firmware_ref/impact.py): full thrust gives this drone 1/hover ≈ 3.3 g
+    _p("est.impact_acc", 39.2, "m/s²", 5.0, 500.0, "chosen: 4 g, above full thrust's 3.3 g"),
+    _p("est.impact_hold_ms", 100, "ms", 0, 1000, "chosen: IMPACT_DETECTED after the last spike"),
+    _p("est.impact_reconverge_ms", 1000, "ms", 0, 10_000, "chosen: baro alone, raised gains"),
+    _p("est.impact_boost", 6.0, "×", 1.0, 20.0, "chosen: baro loop 6× faster re-converging"),
     # -- commander: modes, failsafes ---------------------------------------------------------
     _p("cmd.takeoff_alt", 2.0, "m", 0.3, 100.0, "§4.2.6: climb to −2 m"),
     _p("cmd.max_alt", 30.0, "m", 1.0, 500.0, "chosen: geofence ceiling"),

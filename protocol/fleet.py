@@ -242,6 +242,7 @@ HEALTH_BITS = {
     "SCHEDULER_OVERRUN": 1 << 11,
     "BATTERY_UNMONITORED": 1 << 12,  # no voltage to act on: the low-battery failsafe is off
     "FC_IMU_SCALE": 1 << 13,  # the FC's accelerometer scale is not known (yet), or wrong
+    "ESTIMATOR_RESET": 1 << 14,  # an impact reset the position estimate; re-converging
 }
 
 # Rejection reasons (verify, check_addressing, ReplayWindow, check_echo/check_epoch)

@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
             "metrics). "
             "Scenarios: demo (default: take-off, a short square, a wall impact at 2 m/s, "
             "recovery, landing), hover, square (the thesis's 10 m square), wall (--speed), "
-            "freefall."
+            "freefall (motors cut at 3 m), abort (ABORT at 3 m)."
         ),
     )
     sil.add_argument(
@@ -284,7 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-SCENARIO_NAMES = ("demo", "hover", "square", "wall", "freefall")
+SCENARIO_NAMES = ("demo", "hover", "square", "wall", "freefall", "abort")
 VARIANT_NAMES = ("equations", "thesis_listing")
 
 

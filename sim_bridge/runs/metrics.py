@@ -15,6 +15,7 @@ from sim_bridge.runs.mission import mission_completed, waypoints_reached
 __all__ = [
     "KEPT_WINDOW_S",
     "METRICS",
+    "estimate_metrics",
     "freefall_metrics",
     "hover_metrics",
     "impact_metrics",
@@ -22,6 +23,7 @@ __all__ = [
 ]
 
 KEPT_WINDOW_S = 5.0  # control is kept when the drone stays in hand this long after an impact
+ESTIMATE_AFTER_S = 1.0  # the estimate's error is judged this long after a touchdown or impact
 
 
 def _after(series: dict[str, np.ndarray], t0: float) -> np.ndarray:
@@ -167,3 +169,39 @@ METRICS = {
     "impact": impact_metrics,
     "freefall": freefall_metrics,
 }
+
+
+def _estimate_error_at(series, t: float) -> float | None:
+    """|estimated − true| altitude at time ``t`` (the estimate's zero is the resting CoG of
+    the start), or None past the run's end."""
+    k = int(np.searchsorted(series["t"], t))
+    if k >= len(series["t"]):
+        return None
+    z0 = series["z"][0]
+    return round(float(abs(series["est_z"][k] - (series["z"][k] - z0))), 4)
+
+
+def estimate_metrics(series, contacts, airborne_m: float, touchdown_m: float) -> dict[str, Any]:
+    """How the firmware's altitude estimate came through the run's hardest moments:
+    ``touchdown_s``, the first time the drone, having been ``airborne_m`` up, is back within
+    ``touchdown_m`` of its resting height; ``estimate_error_after_touchdown_m`` and (with a
+    wall contact) ``estimate_error_after_impact_m``, the altitude estimate's error
+    ``ESTIMATE_AFTER_S`` after each (issue 15: within 0.3 m)."""
+    t, z = series["t"], series["z"]
+    out: dict[str, Any] = {"touchdown_s": None, "estimate_error_after_touchdown_m": None}
+    if len(t):
+        height = z[0] - z  # up
+        up = np.nonzero(height >= airborne_m)[0]
+        if len(up):
+            down = np.nonzero(height[up[0] :] <= touchdown_m)[0]
+            if len(down):
+                td = float(t[up[0] + down[0]])
+                out["touchdown_s"] = round(td, 3)
+                out["estimate_error_after_touchdown_m"] = _estimate_error_at(
+                    series, td + ESTIMATE_AFTER_S
+                )
+    if contacts:
+        out["estimate_error_after_impact_m"] = _estimate_error_at(
+            series, contacts[0].t_start_s + ESTIMATE_AFTER_S
+        )
+    return out

@@ -49,7 +49,7 @@ from sim_bridge.logs.cqlog import LogWriter
 from sim_bridge.logs.digest import OutputDigest
 from sim_bridge.logs.recording import RecordingI2cBus, RecordingUart
 from sim_bridge.runs.faults import FaultPlan
-from sim_bridge.runs.metrics import METRICS
+from sim_bridge.runs.metrics import METRICS, estimate_metrics
 from sim_bridge.runs.pacing import Pacer
 from sim_bridge.world.clock import SimClock
 from sim_bridge.world.contact import CONTACT_SETS, ContactModel, Plane
@@ -512,6 +512,7 @@ def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, ri
         if metrics.get("control_kept"):
             metrics["control_kept"] = False
     metrics.update(_flight_metrics(series, armed_ticks, ground_z - top_z, params))
+    metrics.update(estimate_metrics(series, contacts, AIRBORNE_M, TOUCHDOWN_M))
     if "control_kept" not in metrics:
         metrics["control_kept"] = metrics["airborne"] and crashed_at is None
     metrics.update(fc.metrics())

@@ -8,6 +8,7 @@ which metrics judge the flight.
 | `wall`     | take off, a settled level run-up, into the wall at X = 10 m at       | §4.2.8 |
 |            | `--speed`, rebound, back to X = 8 m                                  |        |
 | `freefall` | hover at 3 m, cut the motors (appendix B's disarm), hit the ground   | app. B |
+| `abort`    | hover at 3 m, ABORT: down at `cmd.abort_rate`, motors cut near ground |        |
 | `demo`     | take off, a 4 m square, the wall at 2 m/s, recovery, land (default)  |        |
 
 A scenario is data: its duration, its obstacles, parameter overrides, a list of timed
@@ -150,6 +151,16 @@ def freefall(duration_s: float | None = None, height: float = 3.0, **_: Any) -> 
     )
 
 
+def abort(duration_s: float | None = None, height: float = 3.0, **_: Any) -> Scenario:
+    return Scenario(
+        "abort",
+        duration_s or 20.0,
+        [(0.5, "arm", ()), (1.0, "takeoff", (height,)), (12.0, "abort", ())],
+        (),
+        description=f"ABORT at {height:g} m: down at cmd.abort_rate, motors cut near the ground",
+    )
+
+
 def demo(duration_s: float | None = None, **_: Any) -> Scenario:
     path = [
         (0.0, 0.0, -2.0),
@@ -186,6 +197,7 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "square": square,
     "wall": wall,
     "freefall": freefall,
+    "abort": abort,
 }
 
 

@@ -1360,3 +1360,48 @@ TestCommanderMachine.settings = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
+
+
+# -- stuck on the ground ----------------------------------------------------------------------
+
+
+def test_a_drone_stuck_on_the_ground_in_hold_lands_and_cuts_its_motors():
+    """A drop (motors dead, the estimate back on the ground) in HOLD: still, low, the
+    setpoint 2 m above, thrust at hover and more: LANDED after cmd.landed_time_ms, then
+    DISARMED after cmd.auto_disarm_ms."""
+    r = rig_in("HOLD")
+    r.plant = False
+    s = r.st
+    s.pos_d, s.vel_n, s.vel_e, s.vel_d, s.thrust = Q(-0.05), 0, 0, 0, HOVER * 2
+    t0 = r.t
+    sp = r.until(lambda sp: sp.mode == Mode.LANDED, 5)
+    held = (r.t - t0) / MS
+    assert P["cmd.landed_time_ms"] <= held <= P["cmd.landed_time_ms"] + 100
+    assert sp.motors_cut
+    r.until(lambda sp: sp.mode == Mode.DISARMED, P["cmd.auto_disarm_ms"] / 1000 + 1)
+
+
+@pytest.mark.parametrize(
+    ("what", "pos_d", "vel_d", "thrust"),
+    [
+        ("hovering at its setpoint", -2.0, 0.0, 1.0),
+        ("still falling", -0.05, 1.0, 1.0),
+        ("above half min_alt", -0.3, 0.0, 1.0),
+        ("thrust low: the landing detector's case", -0.05, 0.0, 0.5),
+    ],
+)
+def test_not_stuck_on_the_ground(what, pos_d, vel_d, thrust):
+    r = rig_in("HOLD")
+    r.plant = False
+    s = r.st
+    s.pos_d, s.vel_d, s.thrust = Q(pos_d), Q(vel_d), fx.mul(HOVER, Q(thrust))
+    r.tick(int(3 * S / r.dt))
+    assert r.sp.mode == Mode.HOLD, what
+
+
+def test_a_takeoff_from_the_ground_is_not_stuck():
+    r = rig_in("TAKEOFF")
+    r.plant = False  # the drone has not lifted yet: on the ground, thrust up
+    r.st.pos_d, r.st.thrust = 0, HOVER * 2
+    r.tick(int(3 * S / r.dt))
+    assert r.sp.mode == Mode.TAKEOFF
