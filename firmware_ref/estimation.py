@@ -703,6 +703,49 @@ _FHALF = _F(0.5)
 _FPI = _F(math.pi)
 _F2PI = _F(2.0 * math.pi)
 _Q16_TO_F = _F(1.0 / 65536.0)
+_F_PI_2 = _F(math.pi / 2)
+_F_PI_4 = _F(math.pi / 4)
+_F_TAN_PI_8 = _F(math.tan(math.pi / 8))
+# atan z ≈ z + z³·P(z²) on |z| ≤ tan(π/8): P fitted here (weighted least squares to the
+# minimax, rounded to float32); evaluated in float32 the error is below 2.3e-8 rad
+_ATAN_C0 = _F(-0.3333275616168976)
+_ATAN_C1 = _F(0.19971883296966553)
+_ATAN_C2 = _F(-0.1382448524236679)
+_ATAN_C3 = _F(0.07902669161558151)
+
+
+def _atan2f(y: np.float32, x: np.float32) -> np.float32:
+    """atan2 in float32 operations written out (error below 3e-7 rad; atan2(0, 0) = 0).
+
+    Not numpy's ``arctan2``: its float32 loops are numpy's own (SIMD, by CPU and version),
+    which no C library reproduces; these operations are the same bits in ``c/madgwick.c``
+    and on any IEEE-754 single-precision unit.
+    """
+    ax = abs(x)
+    ay = abs(y)
+    if ax >= ay:
+        if ax == _F0:
+            return _F0
+        z = ay / ax
+    else:
+        z = ax / ay
+    if z > _F_TAN_PI_8:  # atan z = π/4 + atan((z − 1)/(z + 1))
+        a = _F_PI_4
+        z = (z - _F1) / (z + _F1)
+    else:
+        a = _F0
+    z2 = z * z
+    r = a + (z + z * z2 * (((_ATAN_C3 * z2 + _ATAN_C2) * z2 + _ATAN_C1) * z2 + _ATAN_C0))
+    if ax < ay:
+        r = _F_PI_2 - r
+    if x < _F0:
+        r = _FPI - r
+    return -r if y < _F0 else r
+
+
+def _asinf(s: np.float32) -> np.float32:
+    """asin of s in [−1, 1], float32: atan2(s, √((1 − s)(1 + s)))."""
+    return _atan2f(s, np.sqrt((_F1 - s) * (_F1 + s)))
 
 
 class Madgwick:
@@ -869,19 +912,22 @@ class Madgwick:
         self.q3 = z * inv
 
     def euler(self) -> tuple[np.float32, np.float32, np.float32]:
-        """ZYX Euler angles (roll, pitch, yaw) of q, float32 rad; yaw from magnetic north."""
+        """ZYX Euler angles (roll, pitch, yaw) of q, float32 rad; yaw from magnetic north.
+
+        The arctangents are float32 operations written out (``_atan2f``), so a C port
+        computes the same bits."""
         w = self.q0
         x = self.q1
         y = self.q2
         z = self.q3
-        roll = np.arctan2(_F2 * (w * x + y * z), _F1 - _F2 * (x * x + y * y))
+        roll = _atan2f(_F2 * (w * x + y * z), _F1 - _F2 * (x * x + y * y))
         s = _F2 * (w * y - x * z)
         if s > _F1:
             s = _F1
         elif s < -_F1:
             s = -_F1
-        pitch = np.arcsin(s)
-        yaw = np.arctan2(_F2 * (w * z + x * y), _F1 - _F2 * (y * y + z * z))
+        pitch = _asinf(s)
+        yaw = _atan2f(_F2 * (w * z + x * y), _F1 - _F2 * (y * y + z * z))
         return roll, pitch, yaw
 
 

@@ -26,7 +26,14 @@ Rules (identical in C)
   This one rounding rule is used for every fixed-point product, in every Q format.
 - Division truncates toward zero, as C does: ``(a·2^16) / b``. Dividing by zero returns
   INT32_MAX for a > 0, INT32_MIN for a < 0 and 0 for 0 (C would be undefined).
-- ``shr`` is an arithmetic shift (floor); ``shl`` saturates.
+- ``shr`` is an arithmetic shift (floor); ``shl`` saturates. Both are defined for every
+  shift count: ``shr(a, n)`` = floor(a / 2^n) and ``shl(a, n)`` = sat(a · 2^n), a negative
+  count shifting the other way; a count beyond 31 gives the result of 31, which for an int32
+  is the exact value (C's own shifts are undefined there; ``fx_shr``/``fx_shl`` check the
+  count, so no count is undefined in the twin either).
+- ``wrap_pi`` wraps into [−PI, PI): floor modulo TWO_PI (the Q16 2π, 2·PI + 1, as 2π is
+  0.84 LSB above 2·PI) and the one residue that lands on +PI goes to −PI (Q16 PI and −PI are
+  0.84 LSB apart on the circle: the same angle at this resolution).
 - ``from_float`` rounds half up and saturates; ``to_float`` is exact. Both are for set-up
   and display only: the hot path never touches a float.
 
@@ -159,13 +166,25 @@ def muldiv(a: int, b: int, c: int) -> int:
 
 
 def shr(a: int, n: int) -> int:
-    """Arithmetic shift right by n (0..31): floor(a / 2^n)."""
-    return a >> n
+    """Arithmetic shift right: floor(a / 2^n), for any integer count n (as ``fx_shr``).
+
+    A count beyond 31 gives the result of 31 (0 or −1: the exact floor for an int32 a); a
+    negative count shifts left, saturated, as ``shl(a, −n)``.
+    """
+    if n < 0:
+        return shl(a, 31 if n < -31 else -n)
+    return a >> (31 if n > 31 else n)
 
 
 def shl(a: int, n: int) -> int:
-    """Shift left by n (0..31), saturated."""
-    return sat(a << n)
+    """Shift left, saturated: sat(a · 2^n), for any integer count n (as ``fx_shl``).
+
+    A count beyond 31 gives the result of 31 (INT32_MAX, INT32_MIN or 0: the exact saturated
+    value for an int32 a); a negative count shifts right, as ``shr(a, −n)``.
+    """
+    if n < 0:
+        return shr(a, 31 if n < -31 else -n)
+    return sat(a << (31 if n > 31 else n))
 
 
 def from_int(n: int) -> int:
@@ -201,8 +220,10 @@ def sqrt(a: int) -> int:
 
 
 def wrap_pi(a: int) -> int:
-    """A Q16 angle wrapped into [−π, π) (floor modulo 2π, as C's ``%`` corrected for sign)."""
-    return (a + PI) % TWO_PI - PI
+    """A Q16 angle wrapped into [−PI, PI): floor modulo TWO_PI (as C's ``%`` corrected for
+    sign), the one residue that would give +PI given as −PI (see the module doc)."""
+    w = (a + PI) % TWO_PI - PI
+    return -PI if w == PI else w
 
 
 def _mul28(a: int, b: int) -> int:

@@ -1,7 +1,9 @@
 /* fixed.c - see fixed.h and firmware_ref/fixed.py for the rules. */
 #include "fixed.h"
 
+#ifndef FX_NO_FLOAT
 #include <math.h>
+#endif
 
 #define FX_INT32_MIN ((int64_t)INT32_MIN)
 #define FX_INT32_MAX ((int64_t)INT32_MAX)
@@ -408,9 +410,7 @@ static const int32_t ATAN_Q30[257] = {
     834860371, 836986393, 839104126, 841213603, 843314857,
 };
 
-/* floor(x / 2^n) for any sign, without relying on the implementation-defined >> of a
- * negative value: for x < 0, ~x = -x - 1 is non-negative. */
-static int64_t asr64(int64_t x, int n) { return x >= 0 ? x >> n : ~(~x >> n); }
+#define asr64 fx_asr64
 
 int32_t fx_sat(int64_t x) {
     if (x > FX_INT32_MAX) return INT32_MAX;
@@ -435,12 +435,22 @@ int32_t fx_muldiv(int32_t a, int32_t b, int32_t c) {
     return fx_sat(p / c);
 }
 
-int32_t fx_shr(int32_t a, int n) { return (int32_t)asr64(a, n); }
+/* Counts beyond 31 are held at 31 (floor(a / 2^n) and sat(a * 2^n) of an int32_t do not
+ * change beyond it); a negative count shifts the other way. -n is formed only for
+ * n >= -31, so even INT_MIN is defined. */
+int32_t fx_shr(int32_t a, int n) {
+    if (n < 0) return fx_shl(a, n < -31 ? 31 : -n);
+    return (int32_t)asr64(a, n > 31 ? 31 : n);
+}
 
-int32_t fx_shl(int32_t a, int n) { return fx_sat((int64_t)a * ((int64_t)1 << n)); }
+int32_t fx_shl(int32_t a, int n) {
+    if (n < 0) return fx_shr(a, n < -31 ? 31 : -n);
+    return fx_sat((int64_t)a * ((int64_t)1 << (n > 31 ? 31 : n)));
+}
 
 int32_t fx_from_int(int32_t n) { return fx_sat((int64_t)n * FX_ONE); }
 
+#ifndef FX_NO_FLOAT
 int32_t fx_from_float(double x) {
     double scaled;
     if (x != x) return 0; /* NaN: the Python reference refuses it */
@@ -451,11 +461,12 @@ int32_t fx_from_float(double x) {
 }
 
 double fx_to_float(int32_t a) { return (double)a / FX_ONE; }
+#endif
 
-int64_t fx_isqrt(int64_t n) {
-    uint64_t v, root = 0, bit = (uint64_t)1 << 62;
-    if (n <= 0) return 0;
-    v = (uint64_t)n;
+int64_t fx_isqrt(int64_t n) { return n > 0 ? (int64_t)fx_isqrt_u64((uint64_t)n) : 0; }
+
+uint64_t fx_isqrt_u64(uint64_t n) {
+    uint64_t v = n, root = 0, bit = (uint64_t)1 << 62;
     while (bit > v) bit >>= 2;
     while (bit != 0) {
         if (v >= root + bit) {
@@ -466,7 +477,7 @@ int64_t fx_isqrt(int64_t n) {
         }
         bit >>= 2;
     }
-    return (int64_t)root;
+    return root;
 }
 
 int32_t fx_sqrt(int32_t a) { return a > 0 ? (int32_t)fx_isqrt((int64_t)a * FX_ONE) : 0; }
@@ -512,6 +523,8 @@ static int64_t atan2_q30(int64_t y, int64_t x) {
 
 int32_t fx_atan2(int32_t y, int32_t x) { return (int32_t)asr64(atan2_q30(y, x) + 8192, 14); }
 
+int32_t fx_atan2_64(int64_t y, int64_t x) { return (int32_t)asr64(atan2_q30(y, x) + 8192, 14); }
+
 int32_t fx_asin(int32_t a) {
     int64_t s, c, root;
     if (a > FX_ONE) a = FX_ONE;
@@ -525,5 +538,5 @@ int32_t fx_asin(int32_t a) {
 int32_t fx_wrap_pi(int32_t a) {
     int64_t r = ((int64_t)a + FX_PI) % FX_TWO_PI;
     if (r < 0) r += FX_TWO_PI;
-    return (int32_t)(r - FX_PI);
+    return r == 2 * (int64_t)FX_PI ? -FX_PI : (int32_t)(r - FX_PI);
 }

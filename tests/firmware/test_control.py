@@ -340,3 +340,17 @@ def test_mixer_yaw_gives_way_first():
 @given(*(st.integers(fx.INT32_MIN, fx.INT32_MAX) for _ in range(4)))
 def test_mixer_outputs_are_always_in_range(t, r, p, y):
     assert all(0 <= m <= fx.ONE for m in mix(t, r, p, y))
+
+
+def test_mixer_scales_commands_beyond_4096_down_by_a_power_of_two():
+    # every intermediate stays an int32 (as in c/mixer.c): beyond ±2^28 the commands are
+    # shifted right by the count that brings the largest within, their ratios kept
+    big = [fx.INT32_MAX, fx.INT32_MIN, (1 << 29) + 5, -(1 << 30) - 7, (1 << 28) + 1]
+    for t in (0, Q(0.3), fx.ONE):
+        for r in big:
+            for p in (0, Q(0.1), -(1 << 29)):
+                n = 1 if abs(r) <= 1 << 29 else 2 if abs(r) <= 1 << 30 else 3
+                assert mix(t, r, p, 7) == mix(t, r >> n, p >> n, 7 >> n)
+    # the ratio is what counts: a roll command a billion LSB over is full roll authority
+    m = mix(Q(0.5), fx.INT32_MAX, 0, 0)
+    assert m[0] == m[3] == fx.ONE and m[1] == m[2] == 0

@@ -896,6 +896,23 @@ def test_madgwick_jacobians_are_the_derivatives_of_the_objective():
                 assert abs((fp[i] - fm[i]) / (2 * h) - j[i][c]) < 1e-6
 
 
+def test_madgwick_arctangents_are_float32_and_accurate():
+    """The Euler angles' atan2 and asin are float32 operations written out (not numpy's
+    SIMD loops, which no C library reproduces): within 3e-7 rad of the exact functions."""
+    rng = random.Random(19)
+    plane = [(F32(rng.uniform(-3, 3)), F32(rng.uniform(-3, 3))) for _ in range(20_000)]
+    plane += [(F32(y), F32(x)) for y in (-1, 0, 1e-30, 1) for x in (-1, 1e-30, 1) if x or y]
+    worst = 0.0
+    for y, x in plane:
+        v = est._atan2f(y, x)
+        assert type(v) is np.float32
+        worst = max(worst, ang_err(float(v), math.atan2(float(y), float(x))))
+    assert worst < 3e-7
+    units = [F32(rng.uniform(-1, 1)) for _ in range(20_000)] + [F32(v) for v in (-1, 0, 1)]
+    assert max(abs(float(est._asinf(s)) - math.asin(float(s))) for s in units) < 3e-7
+    assert est._atan2f(F32(0), F32(0)) == 0 and est._asinf(F32(1)) == F32(math.pi / 2)
+
+
 def test_madgwick_is_float32_throughout():
     m = est.Madgwick(Params()["est.madgwick_beta"], DT_US)
     g = (F32(0.1), F32(-0.2), F32(0.3))

@@ -4,6 +4,7 @@ import ctypes
 import math
 import random
 import re
+from fractions import Fraction
 from pathlib import Path
 
 import pytest
@@ -80,13 +81,39 @@ def test_float_conversion():
 
 
 def test_wrap_pi():
-    # The range is [-PI, TWO_PI - PI): Q16 π rounds down and 2π rounds up, so +PI stays.
-    hi = fx.TWO_PI - fx.PI
-    assert fx.wrap_pi(fx.PI) == fx.PI and fx.wrap_pi(hi) == -fx.PI and fx.wrap_pi(-fx.PI) == -fx.PI
+    # [-PI, PI): floor modulo TWO_PI (= 2·PI + 1, the Q16 2π), and the one residue that
+    # would give +PI gives -PI (the same angle: Q16 ±PI are 0.84 LSB apart on the circle)
+    assert fx.wrap_pi(fx.PI) == -fx.PI and fx.wrap_pi(-fx.PI) == -fx.PI
+    assert fx.wrap_pi(fx.PI - 1) == fx.PI - 1 and fx.wrap_pi(-fx.PI + 1) == -fx.PI + 1
+    assert fx.wrap_pi(fx.PI + 1) == -fx.PI  # PI + 1 − TWO_PI
+    assert fx.wrap_pi(-fx.PI - 1) == -fx.PI  # −PI − 1 + TWO_PI = +PI, given as −PI
+    assert fx.wrap_pi(-fx.PI - 2) == fx.PI - 1
+    assert fx.wrap_pi(fx.PI + 2 * fx.TWO_PI) == -fx.PI and fx.wrap_pi(0) == 0
     assert fx.wrap_pi(fx.from_float(3 * math.pi / 2)) == fx.from_float(3 * math.pi / 2) - fx.TWO_PI
-    for a in EDGES:
+    near = [k * fx.TWO_PI + fx.PI + d for k in (-3, -1, 0, 1, 5000) for d in range(-3, 4)]
+    for a in EDGES + near + [-a for a in near]:
         w = fx.wrap_pi(a)
-        assert -fx.PI <= w < hi and (w - a) % fx.TWO_PI == 0
+        assert -fx.PI <= w < fx.PI, a
+        assert (w - a) % fx.TWO_PI == 0 or (w == -fx.PI and (a - fx.PI) % fx.TWO_PI == 0), a
+
+
+def _exact_shift(a, n):
+    """sat(floor(a · 2^n)), by exact rational arithmetic."""
+    return fx.sat(math.floor(Fraction(a) * Fraction(2) ** n))
+
+
+def test_shifts_are_defined_for_every_count():
+    # shr(a, n) = floor(a / 2^n), shl(a, n) = sat(a · 2^n), for any int n: a negative count
+    # shifts the other way, a count beyond 31 gives the (exact) result of 31
+    values = [*EDGES, 3, -3, 12345, -12345, 1 << 30, -(1 << 30)]
+    for a in values:
+        for n in range(-70, 71):
+            assert fx.shr(a, n) == _exact_shift(a, -n), (a, n)
+            assert fx.shl(a, n) == _exact_shift(a, n), (a, n)
+    big = 10**9  # held at 31, not a shift by a billion
+    assert fx.shl(1, big) == fx.INT32_MAX and fx.shl(-1, big) == fx.INT32_MIN
+    assert fx.shl(0, big) == 0 and fx.shr(-5, big) == -1 and fx.shr(5, big) == 0
+    assert fx.shr(1, -big) == fx.INT32_MAX and fx.shl(-7, -big) == -1
 
 
 def test_square_roots():
@@ -245,6 +272,16 @@ def test_muldiv_and_shifts_bit_exact(libfixed):
     assert [n for n in big if fx.isqrt(n) != libfixed.fx_isqrt(n)] == []
     sats = [rnd.randint(-(1 << 40), 1 << 40) for _ in range(N)] + [-(1 << 63), (1 << 63) - 1]
     assert [n for n in sats if fx.sat(n) != libfixed.fx_sat(n)] == []
+
+
+def test_shift_counts_outside_0_31_are_defined_and_equal_in_c(libfixed):
+    # C's own shifts are undefined for these counts; fx_shr / fx_shl check the count
+    counts = [*range(-70, 71), -(2**31), -(2**31) + 1, 2**31 - 1, 2**31 - 2, 1000, -1000]
+    values = _int32s(random.Random(6), 300)
+    for n in counts:
+        for a in values:
+            assert libfixed.fx_shr(a, n) == fx.shr(a, n), (a, n)
+            assert libfixed.fx_shl(a, n) == fx.shl(a, n), (a, n)
 
 
 def test_sincos_is_sin_and_cos_bit_for_bit(libfixed):
