@@ -6,6 +6,7 @@ Subcommands:
   fit      fit contact: the contact damping (and K, n) by least squares to a measured CoR
   decode   decode a raw UBX / NMEA / MSP byte capture, one line (or JSON object) per message
   vectors  write golden vectors of the fixed-point flight logic for a C port
+  build-c  build the C twin of the flight logic (cffi) and replay golden vectors through it
   record   run the sensor drivers against the virtual chips over a scripted flight, to a cqlog
   replay   decode a cqlog chip by chip (default), or rerun our drivers on it (--rerun)
   bridge   bridge hil: the plant to a flight controller in MAVLink HIL mode
@@ -215,6 +216,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     vectors.add_argument("--seed", type=int, default=2026, help="input seed (default 2026)")
     vectors.set_defaults(func=cmd_vectors)
+
+    build_c = sub.add_parser(
+        "build-c",
+        help="build the C twin of the flight logic and replay golden vectors through it",
+        description=(
+            "Compile firmware_ref/c (C99, warnings as errors) and bind it to Python with "
+            "cffi, cached by a hash of the sources; print the module's path. With --vectors, "
+            "replay the files of `corequad-sim vectors` through it (every family but tick) "
+            "and name the first row and output that differ."
+        ),
+    )
+    build_c.add_argument("--out", metavar="DIR", help="build directory (default build/ctwin)")
+    build_c.add_argument("--vectors", metavar="DIR", help="replay the golden vectors in DIR")
+    build_c.set_defaults(func=cmd_build_c)
 
     from sim_bridge.runs.record import SCENARIOS
 
@@ -985,6 +1000,28 @@ def cmd_vectors(args: argparse.Namespace) -> int:
         raise JobError(f"cannot write {args.out}: {exc.strerror or exc}") from None
     for path in paths:
         print(path)
+    return 0
+
+
+def cmd_build_c(args: argparse.Namespace) -> int:
+    from sim_bridge.studies import ctwin
+
+    try:
+        twin = ctwin.build(None if args.out is None else Path(args.out))
+        print(twin.__file__)
+        if args.vectors is None:
+            return 0
+        results = ctwin.replay_dir(Path(args.vectors), twin)
+    except ctwin.CBuildError as exc:
+        raise JobError(str(exc)) from None
+    except (OSError, ValueError, KeyError) as exc:
+        raise JobError(f"cannot replay {args.vectors}: {exc}") from None
+    for family, (rows, mismatch) in results.items():
+        what = f"{rows} rows bit-exact" if mismatch is None else mismatch.detail
+        print(f"{family}.json: {what}")
+    failed = [family for family, (_, mismatch) in results.items() if mismatch is not None]
+    if failed:
+        raise JobError(f"the C twin differs from the vectors of: {', '.join(failed)}")
     return 0
 
 
