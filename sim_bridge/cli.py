@@ -1008,12 +1008,15 @@ def cmd_build_c(args: argparse.Namespace) -> int:
 
     try:
         twin = ctwin.build(None if args.out is None else Path(args.out))
-        print(twin.__file__)
-        if args.vectors is None:
-            return 0
-        results = ctwin.replay_dir(Path(args.vectors), twin)
     except ctwin.CBuildError as exc:
         raise JobError(str(exc)) from None
+    except OSError as exc:
+        raise JobError(f"cannot build in {args.out or 'build/ctwin'}: {exc}") from None
+    print(twin.__file__)
+    if args.vectors is None:
+        return 0
+    try:
+        results = ctwin.replay_dir(Path(args.vectors), twin)
     except (OSError, ValueError, KeyError) as exc:
         raise JobError(f"cannot replay {args.vectors}: {exc}") from None
     for family, (rows, mismatch) in results.items():

@@ -2,8 +2,9 @@
  * fixed.h - the fixed-point core of the corequad ESP32 firmware (portable C99).
  *
  * The Python reference firmware_ref/fixed.py computes bit for bit the same results;
- * tests/test_fixed.py compiles this file and checks it. The Q formats, the rounding
- * and saturation rules and the error bounds of the trigonometry are documented there.
+ * tests/firmware/test_fixed.py and test_c_twin.py compile this file and check it. The Q
+ * formats, the rounding and saturation rules and the error bounds of the trigonometry are
+ * documented there.
  *
  *   Q16  int32_t, 16 fractional bits: metres, m/s, radians, gains (range +-32768)
  *   Q28  int32_t, 28 fractional bits: trigonometry internals

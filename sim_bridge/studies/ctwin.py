@@ -35,6 +35,9 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import cffi
+from cffi import FFI
+
 import firmware_ref
 from firmware_ref import estimation as est
 from firmware_ref.control import (
@@ -266,10 +269,8 @@ def _cc_version(cc: str) -> str:
 
 def _key(cc: str, flags: tuple[str, ...]) -> str:
     h = hashlib.sha256()
-    for name in sorted(SOURCES + _HEADERS):
-        h.update(name.encode() + b"\0" + (C_DIR / name).read_bytes() + b"\0")
-    import cffi
-
+    for path in sorted([*C_DIR.glob("*.c"), *C_DIR.glob("*.h")]):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     for part in (CDEF, " ".join(flags), cc, _cc_version(cc), cffi.__version__):
         h.update(part.encode() + b"\0")
     h.update(str(sysconfig.get_config_var("EXT_SUFFIX")).encode())
@@ -320,8 +321,6 @@ def build(out_dir: Path | None = None, extra_cflags: Sequence[str] = ()) -> Modu
 
 
 def _compile(cc: str, flags: tuple[str, ...], work: Path, target: Path) -> None:
-    from cffi import FFI
-
     objects = []
     for name in SOURCES:
         obj = work / (Path(name).stem + ".o")
