@@ -232,6 +232,9 @@ def test_complementary_ahrs_c_equals_python(c_twin, small):
     c = _new(c_twin, "cq_comp_ahrs_t", ahrs, "cq_comp_ahrs_init")
     out = ffi.new("int32_t[3]")
     for k in range(4000):
+        if k == 2000:
+            ahrs.attitude.reset(Q(0.4), Q(-0.3))
+            lib.cq_comp_attitude_reset(ffi.addressof(c.attitude), Q(0.4), Q(-0.3))
         tumble = k % 1000 > 900  # large rates and attitudes too, beyond ±π/2 of roll
         g = [Q(rnd.gauss(0, 6.0 if tumble else 0.3)) for _ in range(3)]
         f = [Q(rnd.gauss(0, 5.0 if tumble else 0.3)) for _ in range(2)] + [Q(rnd.gauss(-9.8, 2))]
@@ -277,6 +280,9 @@ def test_horizontal_filter_c_equals_python(c_twin):
     c = _new(c_twin, "cq_horizontal_filter_t", f, "cq_horizontal_filter_init")
     out = ffi.new("int32_t[4]")
     for k in range(5000):
+        if k == 2505:
+            f.north.reset()
+            lib.cq_position_axis_reset(ffi.addressof(c.north))
         acc = (Q(rnd.gauss(0, 2)), Q(rnd.gauss(0, 2)))
         fix = vel = None
         reset_vel = False
