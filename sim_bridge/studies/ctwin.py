@@ -67,7 +67,9 @@ __all__ = [
 ]
 
 C_DIR = Path(firmware_ref.__file__).resolve().parent / "c"
-SOURCES = ("fixed.c", "control.c", "estimation.c", "mixer.c", "madgwick.c")
+#: The twin's modules: ``<module>.c``, ``.h`` and ``.cdef`` each (add a module here)
+MODULES = ("fixed", "control", "estimation", "mixer", "madgwick")
+SOURCES = tuple(f"{m}.c" for m in MODULES)
 MODULE = "_corequad_ctwin"
 
 #: The flags every source is compiled with: C99, warning-free, and float code that is
@@ -85,151 +87,11 @@ CFLAGS = (
     "-fPIC",
 )
 
-#: The C API as cffi sees it (the headers of ``firmware_ref/c``, without the macros).
-CDEF = """
-int32_t fx_sat(int64_t x);
-int32_t fx_add(int32_t a, int32_t b);
-int32_t fx_sub(int32_t a, int32_t b);
-int32_t fx_mul(int32_t a, int32_t b);
-int32_t fx_div(int32_t a, int32_t b);
-int32_t fx_muldiv(int32_t a, int32_t b, int32_t c);
-int32_t fx_shr(int32_t a, int n);
-int32_t fx_shl(int32_t a, int n);
-int32_t fx_from_int(int32_t n);
-int32_t fx_from_float(double x);
-double fx_to_float(int32_t a);
-int64_t fx_isqrt(int64_t n);
-uint64_t fx_isqrt_u64(uint64_t n);
-int32_t fx_sqrt(int32_t a);
-int32_t fx_sin(int32_t a);
-int32_t fx_cos(int32_t a);
-void fx_sincos(int32_t a, int32_t *s, int32_t *c);
-int32_t fx_atan2(int32_t y, int32_t x);
-int32_t fx_atan2_64(int64_t y, int64_t x);
-int32_t fx_asin(int32_t a);
-int32_t fx_wrap_pi(int32_t a);
+#: The C API as cffi sees it: each module's ``<module>.cdef`` beside its header (the
+#: header's declarations without the macros), in the order of MODULES.
+CDEF = "\n".join((C_DIR / f"{m}.cdef").read_text() for m in MODULES)
 
-typedef struct {
-    int32_t kp; int32_t kd; int32_t kd_dt; int64_t ki_dt; int32_t out_limit;
-    int64_t integ_limit; int32_t d_alpha;
-} cq_pid_config_t;
-typedef struct { cq_pid_config_t cfg; int64_t integ; int32_t d; int64_t prev; bool has_prev; }
-    cq_pid_t;
-void cq_pid_init(cq_pid_t *pid, const cq_pid_config_t *cfg);
-void cq_pid_reset(cq_pid_t *pid);
-int32_t cq_pid_update(cq_pid_t *pid, int64_t setpoint, int64_t measurement, bool has_rate,
-                      int64_t rate, int64_t setpoint_rate);
-typedef struct { cq_pid_config_t pid; int32_t hover, throttle_min, throttle_max; }
-    cq_altitude_ctl_config_t;
-typedef struct { cq_pid_t pid; int32_t hover, throttle_min, throttle_max; } cq_altitude_ctl_t;
-void cq_altitude_ctl_init(cq_altitude_ctl_t *c, const cq_altitude_ctl_config_t *cfg);
-void cq_altitude_ctl_reset(cq_altitude_ctl_t *c);
-int32_t cq_altitude_ctl_update(cq_altitude_ctl_t *c, int32_t z_sp, int32_t z, bool has_vz,
-                               int32_t vz, int32_t vz_sp);
-typedef struct { cq_pid_config_t x, y; int32_t tilt_max; } cq_position_ctl_config_t;
-typedef struct { cq_pid_t x, y; int32_t tilt_max; } cq_position_ctl_t;
-void cq_position_ctl_init(cq_position_ctl_t *c, const cq_position_ctl_config_t *cfg);
-void cq_position_ctl_reset(cq_position_ctl_t *c);
-void cq_position_ctl_update(cq_position_ctl_t *c, int32_t n_sp, int32_t e_sp, int32_t n,
-                            int32_t e, int32_t yaw, bool has_vel, int32_t vn, int32_t ve,
-                            int32_t vn_sp, int32_t ve_sp, int32_t out[2]);
-typedef struct { cq_pid_config_t roll, pitch, yaw; } cq_axes_ctl_config_t;
-typedef struct { cq_pid_t roll, pitch, yaw; } cq_axes_ctl_t;
-void cq_axes_ctl_init(cq_axes_ctl_t *c, const cq_axes_ctl_config_t *cfg);
-void cq_axes_ctl_reset(cq_axes_ctl_t *c);
-void cq_attitude_ctl_update(cq_axes_ctl_t *c, int32_t roll_sp, int32_t pitch_sp, int32_t yaw_sp,
-                            int32_t roll, int32_t pitch, int32_t yaw, int32_t out[3]);
-void cq_rate_ctl_update(cq_axes_ctl_t *c, int32_t p_sp, int32_t q_sp, int32_t r_sp, int32_t p,
-                        int32_t q, int32_t r, int32_t out[3]);
-
-void cq_tilt(int32_t roll, int32_t pitch, int32_t tilt[4]);
-void cq_accel_ned_tilt(const int32_t tilt[4], int32_t yaw, int32_t fx_, int32_t fy, int32_t fz,
-                       int32_t gravity, int32_t out[3]);
-void cq_accel_ned(int32_t roll, int32_t pitch, int32_t yaw, int32_t fx_, int32_t fy, int32_t fz,
-                  int32_t gravity, int32_t out[3]);
-int32_t cq_mag_heading_tilt(int32_t mx, int32_t my, int32_t mz, const int32_t tilt[4],
-                            int32_t declination);
-int32_t cq_mag_heading(int32_t mx, int32_t my, int32_t mz, int32_t roll, int32_t pitch,
-                       int32_t declination);
-typedef struct { int64_t dt32; int64_t k32; bool small; } cq_comp_attitude_config_t;
-typedef struct {
-    cq_comp_attitude_config_t cfg; int64_t roll32, pitch32; int32_t roll, pitch;
-    int32_t tilt[4]; int32_t yaw_rate;
-} cq_comp_attitude_t;
-void cq_comp_attitude_init(cq_comp_attitude_t *a, const cq_comp_attitude_config_t *cfg);
-void cq_comp_attitude_reset(cq_comp_attitude_t *a, int32_t roll, int32_t pitch);
-void cq_comp_attitude_update(cq_comp_attitude_t *a, int32_t p, int32_t q, int32_t r, int32_t ax,
-                             int32_t ay, int32_t az);
-typedef struct { int64_t dt32; int64_t k32; int32_t decl; } cq_heading_config_t;
-typedef struct { cq_heading_config_t cfg; int64_t yaw32; int32_t yaw; bool initialised; }
-    cq_heading_t;
-void cq_heading_init(cq_heading_t *h, const cq_heading_config_t *cfg);
-void cq_heading_reset(cq_heading_t *h, bool has_yaw, int32_t yaw);
-int32_t cq_heading_update(cq_heading_t *h, int32_t yaw_rate, int32_t roll, int32_t pitch,
-                          const int32_t *mag, const int32_t *tilt);
-typedef struct { cq_comp_attitude_config_t attitude; cq_heading_config_t heading; }
-    cq_comp_ahrs_config_t;
-typedef struct {
-    cq_comp_attitude_t attitude; cq_heading_t heading; int32_t roll, pitch, yaw;
-} cq_comp_ahrs_t;
-void cq_comp_ahrs_init(cq_comp_ahrs_t *s, const cq_comp_ahrs_config_t *cfg);
-void cq_comp_ahrs_update(cq_comp_ahrs_t *s, int32_t p, int32_t q, int32_t r, int32_t ax,
-                         int32_t ay, int32_t az, const int32_t *mag, int32_t out[3]);
-typedef struct { int64_t dt32, kp32, kv32; int32_t max_steps; } cq_altitude_filter_config_t;
-typedef struct {
-    cq_altitude_filter_config_t cfg; int64_t z32, v32; int32_t steps; int32_t z, vz;
-    bool initialised;
-} cq_altitude_filter_t;
-void cq_altitude_filter_init(cq_altitude_filter_t *f, const cq_altitude_filter_config_t *cfg);
-void cq_altitude_filter_reset(cq_altitude_filter_t *f);
-void cq_altitude_filter_update(cq_altitude_filter_t *f, int32_t acc_down, bool has_baro,
-                               int32_t z_baro);
-typedef struct {
-    int64_t dt32, kp32, kv32, kvv32; int32_t delay; int32_t max_steps;
-} cq_position_axis_config_t;
-typedef struct {
-    cq_position_axis_config_t cfg; int64_t p32, v32; int64_t off_p, off_v;
-    int64_t hist_p[...]; int64_t hist_v[...]; int32_t idx, steps; int32_t pos, vel;
-    bool initialised;
-} cq_position_axis_t;
-int cq_position_axis_init(cq_position_axis_t *a, const cq_position_axis_config_t *cfg);
-void cq_position_axis_reset(cq_position_axis_t *a);
-void cq_position_axis_update(cq_position_axis_t *a, int32_t acc, bool has_pos, int32_t pos,
-                             bool has_vel, int32_t vel, bool reset_vel);
-typedef struct { cq_position_axis_t north, east; } cq_horizontal_filter_t;
-int cq_horizontal_filter_init(cq_horizontal_filter_t *f, const cq_position_axis_config_t *cfg);
-void cq_horizontal_filter_update(cq_horizontal_filter_t *f, int32_t acc_n, int32_t acc_e,
-                                 const int32_t *fix, const int32_t *vel, bool reset_vel,
-                                 int32_t out[4]);
-typedef struct { int64_t k32; } cq_lowpass_config_t;
-typedef struct { cq_lowpass_config_t cfg; int64_t y32; int32_t y; bool initialised; }
-    cq_lowpass_t;
-void cq_lowpass_init(cq_lowpass_t *f, const cq_lowpass_config_t *cfg);
-void cq_lowpass_reset(cq_lowpass_t *f);
-int32_t cq_lowpass_update(cq_lowpass_t *f, int32_t x);
-
-void cq_mix(int32_t throttle, int32_t d_roll, int32_t d_pitch, int32_t d_yaw, int32_t out[4]);
-
-typedef struct { float beta; float dt; float q0, q1, q2, q3; } cq_madgwick_t;
-void cq_madgwick_init(cq_madgwick_t *m, float beta, float dt);
-void cq_madgwick_reset(cq_madgwick_t *m);
-void cq_madgwick_update_imu(cq_madgwick_t *m, float gx, float gy, float gz, float ax, float ay,
-                            float az);
-void cq_madgwick_update_marg(cq_madgwick_t *m, float gx, float gy, float gz, float ax, float ay,
-                             float az, float mx, float my, float mz);
-void cq_madgwick_euler(const cq_madgwick_t *m, float out[3]);
-float cq_atan2f(float y, float x);
-float cq_asinf(float s);
-typedef struct { float beta, dt, decl; } cq_madgwick_ahrs_config_t;
-typedef struct {
-    cq_madgwick_t filter; float decl; bool has_mag; float mag[3]; int32_t roll, pitch, yaw;
-} cq_madgwick_ahrs_t;
-void cq_madgwick_ahrs_init(cq_madgwick_ahrs_t *s, const cq_madgwick_ahrs_config_t *cfg);
-void cq_madgwick_ahrs_update(cq_madgwick_ahrs_t *s, int32_t p, int32_t q, int32_t r, int32_t ax,
-                             int32_t ay, int32_t az, const int32_t *mag, int32_t out[3]);
-"""
-
-_HEADERS = ("fixed.h", "control.h", "estimation.h", "mixer.h", "madgwick.h")
+_HEADERS = tuple(f"{m}.h" for m in MODULES)
 
 
 class CBuildError(RuntimeError):
@@ -269,7 +131,7 @@ def _cc_version(cc: str) -> str:
 
 def _key(cc: str, flags: tuple[str, ...]) -> str:
     h = hashlib.sha256()
-    for path in sorted([*C_DIR.glob("*.c"), *C_DIR.glob("*.h")]):
+    for path in sorted([*C_DIR.glob("*.c"), *C_DIR.glob("*.h"), *C_DIR.glob("*.cdef")]):
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     for part in (CDEF, " ".join(flags), cc, _cc_version(cc), cffi.__version__):
         h.update(part.encode() + b"\0")
