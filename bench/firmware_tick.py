@@ -6,10 +6,15 @@ at 10 Hz) over the same 10 simulated seconds of sensor input: a take-off to 2 m,
 GOTO, with the noise of thesis table 4.1. The float64 version is built from the float64
 twins the tests check the fixed-point code against (``tests/firmware/test_estimation.py``,
 ``tests/firmware/test_control.py``); both use the same commander (mode logic, not arithmetic).
-Every tick is timed alone (``perf_counter_ns``); the figures are the mean and the 99th
-percentile, and the ratio fixed/float.
+Every tick is timed alone (``perf_counter_ns``); the figures are the mean, the 99th
+percentile and the worst tick, and the ratio fixed/float.
 
-    python bench/firmware_tick.py [--seconds 10]
+The byte-level tick is the same firmware as flown (``sim_bridge.runs.scripted``): the sensor
+drivers on the virtual chips' I2C bus and UART, the FC link to the virtual F411 over MSP, the
+fleet radio with a ground station's commands (arm, take-off, GOTO, a mission, land): its mean,
+p99 and worst tick (and when, in which rate groups), against the bare fixed-point tick.
+
+    python bench/firmware_tick.py [--seconds 10] [--byte-seconds 21]
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))  # the float64 twins live beside the tests
+sys.path.insert(0, str(ROOT / "tests" / "firmware"))  # the float64 twins live in the tests
 
 from test_control import PidFloat  # noqa: E402
 from test_estimation import CompTwin, HeadingTwin, KinematicTwin  # noqa: E402
@@ -230,14 +235,45 @@ def summary(times: list[int]) -> tuple[float, float]:
     return sum(times) / len(times) / 1000, ordered[int(0.99 * len(ordered))] / 1000
 
 
+def run_byte_level(seconds: float) -> tuple[list[int], list[str]]:
+    """Per tick of a byte-level flight: the firmware tick's ns and the groups it ran."""
+    from sim_bridge.runs import scripted
+
+    times: list[int] = []
+    groups: list[str] = []
+    clock = time.perf_counter_ns
+
+    def wrap(tick):
+        fw = tick.__self__  # the drone's Firmware
+
+        def timed(now):
+            s = fw.scheduler
+            due = fw._due[s.ticks % s.cycle]
+            t0 = clock()
+            out = tick(now)
+            times.append(clock() - t0)
+            groups.append("+".join(n for n, on in zip(GROUPS, due, strict=True) if on))
+            return out
+
+        return timed
+
+    scripted.fly(seconds, wrap_tick=wrap)
+    return times, groups
+
+
+GROUPS = ("fast", "attitude", "control", "link", "slow")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds (default 10)")
     ap.add_argument("--repeat", type=int, default=5, help="alternating rounds; best kept")
+    ap.add_argument("--byte-seconds", type=float, default=21.0,
+                    help="simulated seconds of the byte-level flight (default 21)")  # fmt: skip
     args = ap.parse_args()
     params = Params()
     script = sensor_script(args.seconds)
-    results: dict[str, tuple[float, float]] = {}
+    results: dict[str, tuple[float, float, float]] = {}
     # Rounds alternate the two versions, so a slow spell of this shared machine hits both;
     # each keeps its best round.
     for _ in range(args.repeat):
@@ -245,23 +281,42 @@ def main() -> None:
             gc.collect()
             gc.disable()
             try:
-                mean, p99 = summary(run(params, script))
+                times = run(params, script)
             finally:
                 gc.enable()
+            mean, p99 = summary(times)
             if name not in results or mean < results[name][0]:
-                results[name] = (mean, p99)
-    (fm, fp), (dm, dp) = results["fixed"], results["float64"]
+                results[name] = (mean, p99, max(times) / 1000)
+    (fm, fp, fw_), (dm, dp, dw) = results["fixed"], results["float64"]
     ticks = int(args.seconds * 1000)
     print(
         f"python {sys.version.split()[0]}, {ticks} ticks ({args.seconds:g} s at 1 kHz), best of "
         f"{args.repeat}, gc off"
     )
-    print(f"fixed point: mean {fm:6.2f} µs  p99 {fp:6.2f} µs  ({fm / 10:.2f} % of real time)")
-    print(f"float64:     mean {dm:6.2f} µs  p99 {dp:6.2f} µs")
+    print(f"fixed point: mean {fm:6.2f} µs  p99 {fp:6.2f} µs  worst {fw_:7.2f} µs  "
+          f"({fm / 10:.2f} % of real time)")  # fmt: skip
+    print(f"float64:     mean {dm:6.2f} µs  p99 {dp:6.2f} µs  worst {dw:7.2f} µs")
     print(
         f"ratio fixed/float: mean {fm / dm:.2f}x  p99 {fp / dp:.2f}x  (target <= 2x; mean "
         f"< 15 µs: {'ok' if fm < 15 and fm / dm <= 2 else 'MISSED'})"
     )
+    gc.collect()
+    gc.disable()
+    try:
+        times, groups = run_byte_level(args.byte_seconds)
+    finally:
+        gc.enable()
+    bm, bp = summary(times)
+    worst = max(range(len(times)), key=times.__getitem__)
+    print(
+        f"byte-level tick (drivers, MSP link, radio; {len(times)} ticks, one run): mean "
+        f"{bm:6.2f} µs  p99 {bp:6.2f} µs  worst {times[worst] / 1000:7.2f} µs at tick {worst} "
+        f"({worst / 1000:.3f} s, groups {groups[worst] or 'none'})"
+    )
+    ranked = sorted(range(len(times)), key=times.__getitem__, reverse=True)[:5]
+    print("  the five worst: " + ", ".join(
+        f"{times[k] / 1000:.1f} µs at {k / 1000:.3f} s ({groups[k]})" for k in ranked))  # fmt: skip
+    print(f"ratio byte-level/bare fixed: mean {bm / fm:.2f}x  p99 {bp / fp:.2f}x")
 
 
 if __name__ == "__main__":

@@ -321,6 +321,7 @@ class MspFcLink:
         """Read what the FC sent; apply each reply to the link state and ``sensors``."""
         if self._started_us is None:
             self._started_us = now_us
+        self.sticks.step()  # stick curves from the FC's rates, a few points a tick
         data = self.uart.read()
         if data:
             for frame in self._parser.feed(data):

@@ -17,8 +17,9 @@ say, such as one over MAVLink) they are linear with full stick at ``fc.angle_lim
 
 C is a curve's output over its full-stick output (angle mode up to Betaflight 4.4: the
 identity; from 4.5: setpoint(x)/setpoint(1)). :class:`StickCurve` tabulates it at
-``POINTS`` + 1 deflections once, when the FC's rates arrive (in the tick that receives
-MSP_RC_TUNING: :func:`rate_curve_q16`, Betaflight's ``applyRates`` in integer arithmetic;
+``POINTS`` + 1 deflections once the FC's rates arrive (:class:`CurveBuild`,
+``POINTS_PER_TICK`` points a tick over the 13 ticks after MSP_RC_TUNING, the old curves flying
+meanwhile: :func:`rate_curve_q16`, Betaflight's ``applyRates`` in integer arithmetic;
 the table is within 5·10⁻⁴ of the float curve's for any setting of the five rate types, a
 quarter of a microsecond of stick), and inverts it every link tick in Q16: a binary search
 of the table and a straight line between its two points (for the default ACTUAL curve the
@@ -42,7 +43,7 @@ from protocol.betaflight_rates import (
     AxisRates,
 )
 
-__all__ = ["POINTS", "StickCurve", "Sticks", "rate_curve_q16"]
+__all__ = ["POINTS", "POINTS_PER_TICK", "CurveBuild", "StickCurve", "Sticks", "rate_curve_q16"]
 
 POINTS = 128  # table intervals over 0..full stick
 STICK_MID = 1500
@@ -165,12 +166,9 @@ class StickCurve:
     def rate(cls, rates: AxisRates) -> StickCurve:
         """A rate stick (yaw), and angle mode from 4.5: the setpoint over the full-stick
         rate ``rates.max_rate``."""
-        full = rate_curve_q16(rates, ONE)
-        if not full > 0:
-            raise ValueError(f"rates {rates} give no rate at full stick")
-        step = ONE // POINTS
-        table = [_d(rate_curve_q16(rates, i * step), full) for i in range(POINTS + 1)]
-        return cls(table, top=min(ONE, _d(rates.rate_limit << 16, full)))
+        build = CurveBuild(rates)
+        build.step(POINTS + 1)
+        return build.curve()
 
     def invert(self, out: int) -> int:
         """The deflection (Q16, −ONE..ONE) whose output is ``out`` (Q16); beyond ``top``,
@@ -187,11 +185,64 @@ class StickCurve:
         return -x if out < 0 else x
 
 
+class CurveBuild:
+    """A rate curve's :class:`StickCurve`, computed a few points at a time: the FC's rates
+    arrive in a tick, and 387 curve points at once are the costliest tick of a flight
+    (0.9 ms in CPython), so :class:`Sticks` spreads them over the ticks that follow."""
+
+    __slots__ = ("_full", "_high", "_rates", "table", "top")
+
+    def __init__(self, rates: AxisRates) -> None:
+        full = rate_curve_q16(rates, ONE)
+        if not full > 0:
+            raise ValueError(f"rates {rates} give no rate at full stick")
+        self._rates, self._full = rates, full
+        self.top = min(ONE, _d(rates.rate_limit << 16, full))
+        self.table: list[int] = []
+        self._high = 0
+
+    @property
+    def done(self) -> bool:
+        return len(self.table) > POINTS
+
+    def step(self, n: int) -> int:
+        """Compute up to ``n`` more points (their running maximum, as StickCurve keeps it);
+        returns how many were computed."""
+        t, step, k = self.table, ONE // POINTS, 0
+        while k < n and len(t) <= POINTS:
+            v = _d(rate_curve_q16(self._rates, len(t) * step), self._full)
+            if v > self._high:
+                self._high = v
+            t.append(self._high)
+            k += 1
+        return k
+
+    def curve(self) -> StickCurve:
+        """The finished curve."""
+        if not self.done:
+            raise ValueError("the stick curve is not finished")
+        return StickCurve(self.table, top=self.top)
+
+
+POINTS_PER_TICK = 32  # curve points Sticks.step computes per tick: 13 ticks for three curves
+
+
 class Sticks:
     """The stick encoding of the module docstring: :meth:`encode` gives (roll, pitch, yaw,
     throttle) in µs; :meth:`set_fc` takes what the FC reported of its rates and angle limit."""
 
-    __slots__ = ("_idle", "_limit", "_mincheck", "_pitch", "_roll", "_yaw", "_yaw_max", "_yaw_p")
+    __slots__ = (
+        "_builds",
+        "_idle",
+        "_limit",
+        "_mincheck",
+        "_pitch",
+        "_roll",
+        "_yaw",
+        "_yaw_max",
+        "_yaw_max_next",
+        "_yaw_p",
+    )
 
     def __init__(self, params: Params) -> None:
         self._limit = fx.from_float(params["fc.angle_limit"])
@@ -200,6 +251,8 @@ class Sticks:
         self._idle = fx.from_float(params["fc.motor_idle"])
         self._mincheck = params["fc.mincheck_us"]
         self._roll = self._pitch = self._yaw = StickCurve.linear()
+        self._builds: list[CurveBuild | None] | None = None  # roll, pitch, yaw being built
+        self._yaw_max_next = self._yaw_max
 
     @property
     def angle_limit(self) -> int:
@@ -219,17 +272,46 @@ class Sticks:
     ) -> None:
         """The FC's roll, pitch and yaw rates (MSP_RC_TUNING) and whether its angle mode
         follows the rate curve (Betaflight 4.5 and later); its ``angle_limit`` in degrees
-        (MSP_PID_ADVANCED). What is not given stays as it was."""
+        (MSP_PID_ADVANCED). What is not given stays as it was. New curves are built by
+        :meth:`step` over the next ticks (the old ones fly until they are complete)."""
         if rates is not None:
             roll, pitch, yaw = rates
-            self._roll = StickCurve.angle(roll, angle_from_setpoint)
-            self._pitch = StickCurve.angle(pitch, angle_from_setpoint)
-            self._yaw = StickCurve.rate(yaw)
-            self._yaw_max = fx.muldiv(rate_curve_q16(yaw, ONE), fx.PI, 180 << 16)
+            self._builds = [
+                CurveBuild(roll) if angle_from_setpoint else None,  # None: linear (≤ 4.4)
+                CurveBuild(pitch) if angle_from_setpoint else None,
+                CurveBuild(yaw),
+            ]
+            self._yaw_max_next = fx.muldiv(rate_curve_q16(yaw, ONE), fx.PI, 180 << 16)
         if angle_limit_deg is not None:
             if not 0 < angle_limit_deg <= 90:
                 raise ValueError(f"FC angle_limit {angle_limit_deg}° is not in 1..90")
             self._limit = fx.muldiv(angle_limit_deg, fx.PI, 180)
+
+    @property
+    def building(self) -> bool:
+        """Whether curves from the FC's rates are still being built."""
+        return self._builds is not None
+
+    def step(self, points: int = POINTS_PER_TICK) -> None:
+        """Once per tick: compute up to ``points`` points of the curves being built; when all
+        three are complete they replace the ones in use."""
+        builds = self._builds
+        if builds is None:
+            return
+        for b in builds:
+            if b is not None and not b.done:
+                points -= b.step(points)
+                if points <= 0:
+                    return
+        roll, pitch, yaw = (StickCurve.linear() if b is None else b.curve() for b in builds)
+        self._roll, self._pitch, self._yaw = roll, pitch, yaw
+        self._yaw_max = self._yaw_max_next
+        self._builds = None
+
+    def settle(self) -> None:
+        """Finish the curves being built now (set-up and tests; the tick uses :meth:`step`)."""
+        while self._builds is not None:
+            self.step(3 * (POINTS + 1))
 
     def encode(self, cmd, flying: bool, yaw: int) -> tuple[int, int, int, int]:
         """The sticks for ``cmd`` (an ``FcCommand``) with the heading ``yaw`` (Q16 rad);

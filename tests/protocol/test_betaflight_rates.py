@@ -2,13 +2,15 @@
 MSP_RC_TUNING form against stock SITL's bytes, and the firmware's inverse of them."""
 
 import math
+from types import SimpleNamespace
 
 import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from firmware_ref import fixed as fx
-from firmware_ref.sticks import POINTS, StickCurve, rate_curve_q16
+from firmware_ref.params import Params
+from firmware_ref.sticks import POINTS, POINTS_PER_TICK, StickCurve, Sticks, rate_curve_q16
 from protocol import msp
 from protocol.betaflight_rates import (
     DEFAULT_RATES,
@@ -160,3 +162,24 @@ def test_the_default_curve_in_integers():
     r = AxisRates()  # ACTUAL 70 °/s centre, 670 °/s full stick
     assert rate_curve_q16(r, fx.ONE) == 670 << 16
     assert rate_curve_q16(r, fx.ONE // 2) == (35 << 16) + 600 * (fx.ONE // 4)  # 70x + 600x²
+
+
+def test_the_fcs_curves_are_built_a_few_points_a_tick_and_then_flown():
+    """MSP_RC_TUNING arrives in a tick: the 3 × 129 curve points are spread over the next
+    ticks (bounded work), the old curves flying until the new ones are whole."""
+    sticks = Sticks(Params())
+    r = AxisRates(RATES_TYPE_ACTUAL, 7, 67, 0)
+    cmd = SimpleNamespace(roll=fx.ONE // 4, pitch=0, yaw=0, throttle=fx.ONE // 2)
+    before = sticks.encode(cmd, True, 0)
+    sticks.set_fc((r, r, r), angle_from_setpoint=True)
+    ticks = 0
+    while sticks.building:
+        assert sticks.encode(cmd, True, 0) == before  # the old curves until the new are whole
+        sticks.step()
+        ticks += 1
+    assert ticks == -(-3 * (POINTS + 1) // POINTS_PER_TICK)  # 13
+    whole = Sticks(Params())
+    whole.set_fc((r, r, r), angle_from_setpoint=True)
+    whole.settle()
+    assert sticks.encode(cmd, True, 0) == whole.encode(cmd, True, 0) != before
+    assert sticks._roll.table == StickCurve.rate(r).table
