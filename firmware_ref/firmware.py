@@ -244,12 +244,11 @@ class Firmware:
     def estimate_position(self, now_us: int = 0) -> None:
         m, att, st, impact = self.sensors, self.attitude, self.state, self.impact
         acc_n, acc_e, acc_d = accel_ned_tilt(att.tilt, att.yaw, m.ax, m.ay, m.az, self._gravity)
-        if impact.began():  # the impact stopped the vehicle: vertically now, N/E at the next fix
+        if impact.began():  # the impact stopped the vehicle's vertical motion
             self.altitude.stop()
-            m.acc_contact = True
         reconverging = impact.reconverging(now_us)
-        if reconverging:  # no spike, bounce or ringing integrated: the barometer leads
-            acc_n = acc_e = acc_d = 0
+        if reconverging:  # no vertical spike, bounce or ringing integrated: the barometer leads
+            acc_d = 0
         baro = None
         if m.baro_new:
             baro, m.baro_new = m.baro_z, False

@@ -14,10 +14,9 @@ range once its identification gave the accelerometer scale: ±32767 LSB). Then, 
 estimators use it (:class:`firmware_ref.firmware.Firmware`):
 
 - at the impact's first sample the altitude filter's vertical velocity is set to zero (the
-  ground, or the wall, stopped whatever the filter believed), and the horizontal filter
-  takes the next GNSS fix's velocity whole;
-- from then until ``est.impact_reconverge_ms`` after the impact's last sample no acceleration
-  is integrated and the barometer's correction runs ``est.impact_boost`` times faster (the
+  ground stopped whatever the filter believed; in a wall strike it was near zero anyway);
+- from then until ``est.impact_reconverge_ms`` after the impact's last sample no vertical
+  acceleration is integrated and the barometer's correction runs ``est.impact_boost`` times faster (the
   altitude filter's error dynamics at the same damping: 6 rad/s instead of 1, an error left
   at 2 % after a second). Not only the spike is
   left out: over MSP the FC's accelerometer arrives at 10–25 Hz, so a bounce's second touch
@@ -26,6 +25,11 @@ estimators use it (:class:`firmware_ref.firmware.Firmware`):
 - the ``IMPACT_DETECTED`` health bit is set while impact samples come (and for
   ``est.impact_hold_ms`` after the last), ``ESTIMATOR_RESET`` while the estimate
   re-converges (each a health event in the SIL's metrics).
+
+The horizontal filter is left to what it had: the FC links' contact gate keeps a sparse
+sample's horizontal contact force out and has the next GNSS velocity taken whole
+(``fc_link.ContactGate``); with the IMU at 1 kHz (``--fc inline``) the wall's impulse is
+measured and integrated (coasting through it instead lost a 9 m/s drag-free wall strike).
 
 Integer arithmetic only (a sum of three squares against a squared limit).
 """
