@@ -16,9 +16,9 @@ estimators use it (:class:`firmware_ref.firmware.Firmware`):
 - at the impact's first sample the altitude filter's vertical velocity is set to zero (the
   ground stopped whatever the filter believed; in a wall strike it was near zero anyway);
 - from then until ``est.impact_reconverge_ms`` after the impact's last sample no vertical
-  acceleration is integrated and the barometer's correction runs ``est.impact_boost`` times faster (the
-  altitude filter's error dynamics at the same damping: 6 rad/s instead of 1, an error left
-  at 2 % after a second). Not only the spike is
+  acceleration is integrated and the barometer's correction runs ``est.impact_boost`` times
+  faster (the altitude filter's error dynamics at the same damping: 6 rad/s instead of 1,
+  an error left at 2 % after a second). Not only the spike is
   left out: over MSP the FC's accelerometer arrives at 10–25 Hz, so a bounce's second touch
   of 2–3 g (below any impact threshold) is one sample held for 40–100 ms, a metre per second
   of error if integrated (``corequad-sim sil freefall``: 11 g, then 1.7 g and 3.1 g);

@@ -782,15 +782,24 @@ def build_page(
         "velocity from the position corrections alone."
     )
     if not quick:
-        t = {k: m[k].get("tracking_error_t40_m") for k, _ in dep}
+
+        def dist(key: str) -> str:
+            run = m[key]
+            value = run.get("tracking_error_t40_m")
+            if value is not None:
+                return f"{_f(value, '.4f')} m"
+            if run.get("crashed"):
+                return f"a crash at {_f(run.get('crash_time_s'), '.1f')} s"
+            return "no distance (the run did not reach t = 40 s)"
+
         add("")
         add(
-            f"Measured (distance to the path, t ≥ 40 s): {_f(t['square'], '.4f')} m as "
-            f"configured; {_f(t['square_alpha_0998'], '.4f')} m with α = 0.998 and "
-            f"{_f(t['square_alpha_098'], '.4f')} m with the thesis's 0.98; "
-            f"{_f(t['square_no_drag'], '.4f')} m in the drag-free plant; "
-            f"{_f(t['square_no_gnss_vel'], '.4f')} m without the GNSS velocity; "
-            f"{_f(t['square_thesis_plant'], '.4f')} m in eq. 3.5's plant (near level the "
+            f"Measured (distance to the path, t ≥ 40 s): {dist('square')} as "
+            f"configured; {dist('square_alpha_0998')} with α = 0.998 and "
+            f"{dist('square_alpha_098')} with the thesis's 0.98; "
+            f"{dist('square_no_drag')} in the drag-free plant; "
+            f"{dist('square_no_gnss_vel')} without the GNSS velocity; "
+            f"{dist('square_thesis_plant')} in eq. 3.5's plant (near level the "
             "two plants agree; they part in tumbles and pitched impacts, below)."
         )
     add(
