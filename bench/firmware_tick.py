@@ -12,7 +12,9 @@ percentile and the worst tick, and the ratio fixed/float.
 The byte-level tick is the same firmware as flown (``sim_bridge.runs.scripted``): the sensor
 drivers on the virtual chips' I2C bus and UART, the FC link to the virtual F411 over MSP, the
 fleet radio with a ground station's commands (arm, take-off, GOTO, a mission, land): its mean,
-p99 and worst tick (and when, in which rate groups), against the bare fixed-point tick.
+p99 and worst tick in the thread's CPU time (and when, in which rate groups), against the
+bare fixed-point tick. The HAL calls inside the tick are the simulated chips' and air's:
+their cost is in the figures too.
 
     python bench/firmware_tick.py [--seconds 10] [--byte-seconds 21]
 """
@@ -141,12 +143,16 @@ class FloatFirmware:
         self.throttle = self.roll_sp = self.pitch_sp = 0.0
         self.out = (0, 0.0, 0.0, 0.0)
         self.ticks = 0
+        self.impact2 = p["est.impact_acc"] ** 2
+        self.last_impact_us = -(1 << 62)
 
     def tick(self, now_us: int) -> None:
         k = self.ticks
         attitude, control, link, slow = k % 2 == 1, k % 10 == 2, k % 20 == 3, k % 100 == 4
         if attitude:
             p, q, r, ax, ay, az = self.imu
+            if ax * ax + ay * ay + az * az > self.impact2:  # firmware_ref.impact's check
+                self.last_impact_us = now_us
             roll, pitch = self.att.update(p, q, r, ax, ay, az)
             self.yaw = self.head.update(self.att.yaw_rate, roll, pitch, self.mag)
             self.mag = None
@@ -236,12 +242,14 @@ def summary(times: list[int]) -> tuple[float, float]:
 
 
 def run_byte_level(seconds: float) -> tuple[list[int], list[str]]:
-    """Per tick of a byte-level flight: the firmware tick's ns and the groups it ran."""
+    """Per tick of a byte-level flight: the firmware tick's CPU ns and the groups it ran."""
     from sim_bridge.runs import scripted
 
     times: list[int] = []
     groups: list[str] = []
-    clock = time.perf_counter_ns
+    # the thread's CPU time: a tick the OS preempted (another process on a shared core) is
+    # not counted as the firmware's cost, which the worst tick would otherwise mostly be
+    clock = time.thread_time_ns
 
     def wrap(tick):
         fw = tick.__self__  # the drone's Firmware
@@ -309,7 +317,7 @@ def main() -> None:
     bm, bp = summary(times)
     worst = max(range(len(times)), key=times.__getitem__)
     print(
-        f"byte-level tick (drivers, MSP link, radio; {len(times)} ticks, one run): mean "
+        f"byte-level tick (drivers, MSP link, radio; {len(times)} ticks, one run, CPU time): mean "
         f"{bm:6.2f} µs  p99 {bp:6.2f} µs  worst {times[worst] / 1000:7.2f} µs at tick {worst} "
         f"({worst / 1000:.3f} s, groups {groups[worst] or 'none'})"
     )

@@ -190,9 +190,10 @@ class Firmware:
         if fast:
             if self.radio is not None:  # fleet commands in, ACKs and telemetry out
                 self.radio.update(now_us, self)
-            self.acquire(now_us)
+            if self.drivers is not None or self.fc_link is not None:
+                self.acquire(now_us)
         if attitude:
-            self.estimate_attitude()
+            self.estimate_attitude(now_us)
         if control:
             self.estimate_position(now_us)
         if slow:
@@ -208,7 +209,7 @@ class Firmware:
 
     def acquire(self, now_us: int) -> None:
         """Read the FC link; advance the sensor drivers; copy each new measurement into
-        ``sensors``; look for an impact in the specific force."""
+        ``sensors``."""
         d, m, seq, fc = self.drivers, self.sensors, self._seq, self.fc_link
         if fc is not None:
             fc.receive(now_us, m)
@@ -216,7 +217,6 @@ class Firmware:
             if lsb != self._acc_lsb:  # the FC's accelerometer range, once its scale is known
                 self._acc_lsb = lsb
                 self.impact.set_range(None if not lsb else fx.muldiv(32767, self._gravity, lsb))
-        self.impact.sample(now_us, m.ax, m.ay, m.az)
         if d is None:
             return
         d.update(now_us)
@@ -233,8 +233,11 @@ class Firmware:
             m.gnss_vn, m.gnss_ve, m.gnss_vd = gnss.gnss_vn, gnss.gnss_ve, gnss.gnss_vd
             m.gnss_ok, m.gnss_new = gnss.gnss_ok, True
 
-    def estimate_attitude(self) -> None:
+    def estimate_attitude(self, now_us: int = 0) -> None:
         m = self.sensors
+        # impacts in the specific force (500 Hz: a spike lasts 10 ms or more; an FC link's
+        # samples come at 10-25 Hz)
+        self.impact.sample(now_us, m.ax, m.ay, m.az)
         if m.mag_new:
             m.mag_new = False
             self.attitude.update(m.p, m.q, m.r, m.ax, m.ay, m.az, m.mag)

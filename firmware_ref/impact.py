@@ -7,10 +7,11 @@ it for a whole poll period) leaves the altitude filter with a velocity of metres
 that the drone does not have. The barometer then needs many seconds to pull the estimate
 back, and the altitude controller flies on the wrong altitude meanwhile.
 
-:class:`ImpactMonitor` sees every accelerometer sample the tick has (1 kHz, the fast
-group). A sample is an impact when its specific force exceeds ``est.impact_acc`` (above the
-3.3 g that full thrust gives this drone) or when any axis is at the IMU's range (the FC's
-range once its identification gave the accelerometer scale: ±32767 LSB). Then, as the
+:class:`ImpactMonitor` looks at the accelerometer in the attitude group (500 Hz: a spike
+lasts 10 ms or more, and an FC link's samples come at 10–25 Hz). A sample is an impact
+when its specific force exceeds ``est.impact_acc`` (above the 3.3 g that full thrust gives
+this drone) or reaches the IMU's range (the FC's, once its identification gave the
+accelerometer scale: ±32767 LSB; an axis clipped there is at least that). Then, as the
 estimators use it (:class:`firmware_ref.firmware.Firmware`):
 
 - at the impact's first sample the altitude filter's vertical velocity is set to zero (the
@@ -45,16 +46,17 @@ __all__ = ["ESTIMATOR_RESET", "IMPACT_DETECTED", "ImpactMonitor"]
 IMPACT_DETECTED = HEALTH_BITS["IMPACT_DETECTED"]
 ESTIMATOR_RESET = HEALTH_BITS["ESTIMATOR_RESET"]
 _NEVER = -(1 << 62)
+_UNKNOWN_RANGE2 = 1 << 126  # no clipping known: above any sum of three int32 squares
 
 
 class ImpactMonitor:
     """Impact detection on the specific force, and the windows the estimators follow."""
 
     __slots__ = (
+        "_clip2",
         "_hold_us",
         "_last_us",
         "_limit2",
-        "_range",
         "_reconverge_us",
         "_started",
         "impacts",
@@ -65,22 +67,21 @@ class ImpactMonitor:
         self._limit2 = limit * limit  # Q32 (m/s²)²: compared with a Q32 sum of squares
         self._hold_us = params["est.impact_hold_ms"] * 1000
         self._reconverge_us = params["est.impact_reconverge_ms"] * 1000
-        self._range: int | None = None  # Q16 m/s², the IMU's saturation, when known
+        self._clip2 = _UNKNOWN_RANGE2  # the IMU's range squared (Q32), when known
         self._last_us = _NEVER  # the latest impact sample
         self._started = False  # an impact began since the estimators last looked
         self.impacts = 0  # impacts seen (a run of impact samples counts once)
 
     def set_range(self, full_scale: int | None) -> None:
         """The accelerometer's range (Q16 m/s², the magnitude of a clipped axis), or None."""
-        self._range = full_scale
+        self._clip2 = _UNKNOWN_RANGE2 if full_scale is None else full_scale * full_scale
 
     def sample(self, now_us: int, ax: int, ay: int, az: int) -> bool:
-        """One accelerometer sample (Q16 m/s², body axes); True if it is an impact."""
-        r = self._range
-        clipped = r is not None and (
-            ax >= r or ax <= -r or ay >= r or ay <= -r or az >= r or az <= -r
-        )
-        if not clipped and ax * ax + ay * ay + az * az <= self._limit2:
+        """One accelerometer sample (Q16 m/s², body axes); True if it is an impact: above
+        ``est.impact_acc``, or as large as the IMU's range (an axis clipped at it is at
+        least that; with any real IMU's range, 8 or 16 g, above 4 g anyway)."""
+        m2 = ax * ax + ay * ay + az * az
+        if m2 <= self._limit2 and m2 < self._clip2:
             return False
         if now_us - self._last_us > self._hold_us:
             self.impacts += 1
