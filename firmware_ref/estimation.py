@@ -472,8 +472,9 @@ class AltitudeFilter:
         self._steps = n
         self._z32 = z
         self._v32 = v_new
-        zq = self.z = (z + _RND) >> 16
-        vq = self.vz = (v_new + _RND) >> 16
+        # saturated: a state at _STATE_MAX would round up to 2^31, beyond int32
+        zq = self.z = _sat((z + _RND) >> 16)
+        vq = self.vz = _sat((v_new + _RND) >> 16)
         return zq, vq
 
 
@@ -626,8 +627,8 @@ class PositionAxis:
         self._steps = n
         self._p32 = p
         self._v32 = v_new
-        pq = self.pos = (p + _RND) >> 16
-        vq = self.vel = (v_new + _RND) >> 16
+        pq = self.pos = _sat((p + _RND) >> 16)  # saturated: as AltitudeFilter's
+        vq = self.vel = _sat((v_new + _RND) >> 16)
         return pq, vq
 
 

@@ -211,8 +211,13 @@ void cq_altitude_filter_reset(cq_altitude_filter_t *f) {
     f->initialised = false;
 }
 
+void cq_altitude_filter_stop(cq_altitude_filter_t *f) {
+    f->v32 = 0;
+    f->vz = 0;
+}
+
 void cq_altitude_filter_update(cq_altitude_filter_t *f, int32_t acc_down, bool has_baro,
-                               int32_t z_baro) {
+                               int32_t z_baro, bool boost) {
     int64_t dt32 = f->cfg.dt32, v = f->v32;
     int64_t v_new = v + RND16(acc_down * dt32);
     int64_t z = f->z32 + RND16(fx_asr64(v + v_new + 65536, 17) * dt32); /* trapezoid */
@@ -221,8 +226,10 @@ void cq_altitude_filter_update(cq_altitude_filter_t *f, int32_t acc_down, bool h
     if (has_baro) {
         if (f->initialised) {
             int64_t e = fx_sat(RND16(q32(z_baro) - z));
-            z += RND16(e * gain(f->cfg.kp32, n));
-            v_new += RND16(e * gain(f->cfg.kv32, n));
+            int64_t kp = boost ? f->cfg.boost32[0] : f->cfg.kp32;
+            int64_t kv = boost ? f->cfg.boost32[1] : f->cfg.kv32;
+            z += RND16(e * gain(kp, n));
+            v_new += RND16(e * gain(kv, n));
         } else {
             z = q32(z_baro);
             v_new = 0;
@@ -235,8 +242,8 @@ void cq_altitude_filter_update(cq_altitude_filter_t *f, int32_t acc_down, bool h
     f->steps = n;
     f->z32 = z;
     f->v32 = v_new;
-    f->z = (int32_t)RND16(z);
-    f->vz = (int32_t)RND16(v_new);
+    f->z = fx_sat(RND16(z)); /* a state at CQ_STATE_MAX rounds up to 2^31 */
+    f->vz = fx_sat(RND16(v_new));
 }
 
 /* -- horizontal position ----------------------------------------------------------------- */
@@ -319,8 +326,8 @@ void cq_position_axis_update(cq_position_axis_t *a, int32_t acc, bool has_pos, i
     a->steps = n;
     a->p32 = p;
     a->v32 = v_new;
-    a->pos = (int32_t)RND16(p);
-    a->vel = (int32_t)RND16(v_new);
+    a->pos = fx_sat(RND16(p));
+    a->vel = fx_sat(RND16(v_new));
 }
 
 int cq_horizontal_filter_init(cq_horizontal_filter_t *f, const cq_position_axis_config_t *cfg) {

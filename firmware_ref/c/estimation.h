@@ -122,6 +122,7 @@ void cq_comp_ahrs_update(cq_comp_ahrs_t *s, int32_t p, int32_t q, int32_t r, int
 
 typedef struct {
     int64_t dt32, kp32, kv32; /* Q32: dt, k_pos * dt, k_vel * dt */
+    int64_t boost32[2];       /* Q32: kp32, kv32 re-converging after an impact (boost) */
     int32_t max_steps;        /* the longest correction gap, in updates */
 } cq_altitude_filter_config_t;
 
@@ -135,9 +136,13 @@ typedef struct {
 
 void cq_altitude_filter_init(cq_altitude_filter_t *f, const cq_altitude_filter_config_t *cfg);
 void cq_altitude_filter_reset(cq_altitude_filter_t *f);
-/* a_D and, when a new sample came (has_baro), z_baro -> f->z, f->vz */
+/* zero the vertical velocity (an impact stopped the vehicle: firmware_ref/impact.py) */
+void cq_altitude_filter_stop(cq_altitude_filter_t *f);
+/* a_D and, when a new sample came (has_baro), z_baro -> f->z, f->vz; boost: the
+ * barometer's correction with the gains boost32 (est.impact_boost times faster at the
+ * same damping), while re-converging after an impact */
 void cq_altitude_filter_update(cq_altitude_filter_t *f, int32_t acc_down, bool has_baro,
-                               int32_t z_baro);
+                               int32_t z_baro, bool boost);
 
 /* -- horizontal position: PositionAxis, HorizontalFilter --------------------------------- */
 

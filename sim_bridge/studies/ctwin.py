@@ -262,7 +262,8 @@ def config_fields(obj: Any) -> tuple[str, dict[str, Any]]:
             "heading": config_fields(obj.heading)[1],
         }
     if isinstance(obj, est.AltitudeFilter):
-        return "cq_altitude_filter_config_t", _attrs(obj, ("_dt32", "_kp32", "_kv32", "_max_steps"))
+        names = ("_dt32", "_kp32", "_kv32", "_boost32", "_max_steps")
+        return "cq_altitude_filter_config_t", _attrs(obj, names)
     if isinstance(obj, est.PositionAxis):
         names = ("_dt32", "_kp32", "_kv32", "_kvv32", "_delay", "_max_steps")
         return "cq_position_axis_config_t", _attrs(obj, names)
@@ -388,7 +389,7 @@ def _altitude(c: ModuleType, config: dict) -> Stepper:
 
     def step(row: list) -> list:
         acc, baro = row
-        lib.cq_altitude_filter_update(f, acc, baro is not None, baro or 0)
+        lib.cq_altitude_filter_update(f, acc, baro is not None, baro or 0, False)
         return [f.z, f.vz]
 
     return step
