@@ -68,7 +68,17 @@ __all__ = [
 
 C_DIR = Path(firmware_ref.__file__).resolve().parent / "c"
 #: The twin's modules: ``<module>.c``, ``.h`` and ``.cdef`` each (add a module here)
-MODULES = ("fixed", "control", "estimation", "mixer", "madgwick")
+MODULES = (
+    "fixed",
+    "control",
+    "estimation",
+    "mixer",
+    "madgwick",
+    "impact",
+    "ms5611",
+    "scheduler",
+    "units",
+)
 SOURCES = tuple(f"{m}.c" for m in MODULES)
 MODULE = "_corequad_ctwin"
 
@@ -237,6 +247,8 @@ def config_fields(obj: Any) -> tuple[str, dict[str, Any]]:
     integers the object derived from its float parameters, which the C init takes as they
     are (the Madgwick filters' float32 beta, dt and declination, as float). Raises
     ``TypeError`` for a class without a C twin."""
+    if (tick_part := _tick_part_fields(obj)) is not None:
+        return tick_part
     if isinstance(obj, Pid):
         return "cq_pid_config_t", _pid_fields(obj)
     if isinstance(obj, AltitudeController):
@@ -485,3 +497,29 @@ def replay_dir(
         data = json.loads((Path(directory) / f"{family}.json").read_text())
         out[family] = (len(data["steps"]), replay(family, data, twin))
     return out
+
+
+# -- config structs of the tick's parts (impact, scheduler) ------------------------------------
+
+
+def _tick_part_fields(obj: Any) -> tuple[str, dict[str, Any]] | None:
+    """:func:`config_fields` of an ImpactMonitor or a Scheduler (its five stage groups, in
+    ``Firmware``'s order), None for another object."""
+    from firmware_ref.firmware import STAGE_GROUPS
+    from firmware_ref.impact import ImpactMonitor
+    from firmware_ref.scheduler import Scheduler
+
+    if isinstance(obj, ImpactMonitor):
+        return "cq_impact_config_t", _attrs(obj, ("_limit2", "_hold_us", "_reconverge_us"))
+    if isinstance(obj, Scheduler):
+        if tuple(obj.groups) != STAGE_GROUPS:
+            raise ValueError(
+                f"the C scheduler has the groups {STAGE_GROUPS}, not {tuple(obj.groups)}"
+            )
+        groups = [obj.groups[name] for name in STAGE_GROUPS]
+        return "cq_sched_config_t", {
+            "period": [g.period for g in groups],
+            "phase": [g.phase for g in groups],
+            "cycle": obj.cycle,
+        }
+    return None
