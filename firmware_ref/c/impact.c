@@ -20,14 +20,14 @@ static uint64_t square(int32_t a) { /* a^2 <= 2^62, also for INT32_MIN */
     return u * u;
 }
 
-static bool at_range(int64_t a, int64_t r) { return a >= r || a <= -r; }
-
 bool cq_impact_sample(cq_impact_t *m, int64_t now_us, int32_t ax, int32_t ay, int32_t az) {
-    int64_t r = m->range; /* -r in int64_t: defined for INT32_MIN too */
-    bool clipped = m->has_range && (at_range(ax, r) || at_range(ay, r) || at_range(az, r));
-    /* a negative limit2 (no square is) lets every sample through, as in the reference */
-    if (!clipped && (m->cfg.limit2 >= 0 &&
-                     square(ax) + square(ay) + square(az) <= (uint64_t)m->cfg.limit2))
+    /* three squares of int32 values: below 3 * 2^62, within uint64_t */
+    uint64_t m2 = square(ax) + square(ay) + square(az);
+    /* an axis clipped at the range has at least the range's square; a negative limit2
+       (no square is) lets every sample through, as in the reference */
+    bool below_limit = m->cfg.limit2 >= 0 && m2 <= (uint64_t)m->cfg.limit2;
+    bool below_range = !m->has_range || m2 < square(m->range);
+    if (below_limit && below_range)
         return false;
     if (now_us - m->last_us > m->cfg.hold_us) {
         m->impacts++;

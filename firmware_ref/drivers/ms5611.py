@@ -78,7 +78,7 @@ rather than the measured one (the die is warmer than the air). This is the exact
 the atmosphere the simulation uses. Per sample the firmware does not compute a power: at
 start-up (module import, before the first tick; in C a ``const`` table) the standard pressure
 altitude h_ISA is tabulated, Q16 m, every 32 Pa of absolute pressure over the sensor's
-1000..120000 Pa (3721 int32, 14.5 KB); when the ground reference is taken its h_ISA(p0) is one
+1000..120000 Pa (3720 int32, 14.5 KB); when the ground reference is taken its h_ISA(p0) is one
 integer interpolation, and each sample is another (int64 product) and a subtraction. Its
 error against the exact formula (tests/firmware/drivers/test_ms5611.py checks each bound): over
 −100..+1000 m relative, below 0.15 mm for grounds from sea level to 1000 m (90..110 kPa) and
