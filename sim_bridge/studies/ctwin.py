@@ -39,6 +39,7 @@ import cffi
 from cffi import FFI
 
 import firmware_ref
+from firmware_ref import commander as cmd
 from firmware_ref import estimation as est
 from firmware_ref.control import (
     AltitudeController,
@@ -68,7 +69,7 @@ __all__ = [
 
 C_DIR = Path(firmware_ref.__file__).resolve().parent / "c"
 #: The twin's modules: ``<module>.c``, ``.h`` and ``.cdef`` each (add a module here)
-MODULES = ("fixed", "control", "estimation", "mixer", "madgwick")
+MODULES = ("fixed", "control", "estimation", "mixer", "madgwick", "commander")
 SOURCES = tuple(f"{m}.c" for m in MODULES)
 MODULE = "_corequad_ctwin"
 
@@ -277,6 +278,8 @@ def config_fields(obj: Any) -> tuple[str, dict[str, Any]]:
             "dt": float(f.dt),
             "decl": float(obj._decl),
         }
+    if isinstance(obj, cmd.Commander):
+        return "cq_commander_config_t", _commander_fields(obj)
     raise TypeError(f"no C twin for {type(obj).__name__}")
 
 
@@ -484,3 +487,24 @@ def replay_dir(
         data = json.loads((Path(directory) / f"{family}.json").read_text())
         out[family] = (len(data["steps"]), replay(family, data, twin))
     return out
+
+
+def _commander_fields(c: cmd.Commander) -> dict[str, Any]:
+    """The commander's set-up integers (Q16, us) and its named missions, in the order of
+    ``commander.MISSIONS`` (a name is its index: ``cq_commander_start_mission_named``)."""
+    names = (
+        "_climb_rate", "_land_rate", "_abort_rate", "_gnss_rate", "_cut_alt", "_landed_speed",
+        "_landed_thrust", "_radius", "_mission_speed", "_goto_speed_min", "_goto_speed_max",
+        "_min_alt", "_max_alt", "_max_radius", "_takeoff_alt", "_low_v", "_crit_v",
+        "_link_timeout_us", "_link_land_us", "_gnss_timeout_us", "_debounce_us",
+        "_landed_time_us", "_auto_disarm_us",
+    )  # fmt: skip
+    missions = list(cmd._MISSIONS_Q16.values())  # at most CQ_CMD_MAX_MISSIONS (4)
+    if len(missions) > 4 or not all(1 <= len(wps) <= cmd.MAX_WAYPOINTS for wps in missions):
+        raise ValueError("the named missions do not fit cq_commander_config_t")
+    return {
+        **_attrs(c, names),
+        "batt_source": int(c._batt_source),
+        "n_missions": len(missions),
+        "missions": [{"count": len(wps), "wps": [list(wp) for wp in wps]} for wps in missions],
+    }

@@ -446,7 +446,7 @@ def test_no_undefined_behaviour_on_the_edges(c_twin, vectors):
 # -- 32-bit, freestanding, no float ---------------------------------------------------------
 
 STRICT = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Wpedantic", "-Werror"]
-INTEGER_SOURCES = ("fixed.c", "control.c", "estimation.c", "mixer.c")
+INTEGER_SOURCES = ("fixed.c", "control.c", "estimation.c", "mixer.c", "commander.c")
 # the float part on a 32-bit target without the 32-bit C library installed: the three
 # declarations madgwick.c and fixed.c take from <math.h>
 STUB_MATH = "float sqrtf(float);\nfloat fabsf(float);\ndouble floor(double);\n"
