@@ -790,7 +790,9 @@ def build_page(
                 return f"{_f(value, '.4f')} m"
             if run.get("crashed"):
                 return f"a crash at {_f(run.get('crash_time_s'), '.1f')} s"
-            return "no distance (the run did not reach t = 40 s)"
+            if run.get("tumbled"):
+                return f"a tumble at {_f(run.get('tumble_time_s'), '.1f')} s"
+            return "no distance (the mission was not flown past t = 40 s)"
 
         add("")
         add(
