@@ -223,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Compile firmware_ref/c (C99, warnings as errors) and bind it to Python with "
             "cffi, cached by a hash of the sources; print the module's path. With --vectors, "
-            "replay the files of `corequad-sim vectors` through it (every family but tick) "
+            "replay the files of `corequad-sim vectors` through it (every family, the whole "
+            "tick too) "
             "and name the first row and output that differ."
         ),
     )

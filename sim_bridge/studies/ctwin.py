@@ -10,8 +10,9 @@ load. ``corequad-sim build-c`` runs it.
 
 :func:`replay` feeds a golden-vector file of ``corequad-sim vectors``
 (:mod:`sim_bridge.studies.vectors`) through the C build, row by row, and reports the first
-output that differs. Every family but ``tick`` (the whole 1 kHz tick, which needs the
-commander, not ported yet) is replayable: :data:`FAMILIES`.
+output that differs. Every family is replayable (:data:`FAMILIES`), ``tick`` too: the
+whole 1 kHz tick (``firmware.c``) with the commander calls of its ``commands``
+(:func:`command_q16`).
 
 This is tooling, not flight logic: it lives here rather than in ``firmware_ref`` because it
 runs a compiler and writes files, which the firmware never does.
@@ -58,11 +59,13 @@ __all__ = [
     "CBuildError",
     "Mismatch",
     "build",
+    "command_q16",
     "compiler",
     "config_fields",
     "config_of",
     "default_build_dir",
     "new_config",
+    "new_firmware",
     "replay",
     "replay_dir",
 ]
@@ -80,6 +83,7 @@ MODULES = (
     "scheduler",
     "units",
     "commander",
+    "firmware",
 )
 SOURCES = tuple(f"{m}.c" for m in MODULES)
 MODULE = "_corequad_ctwin"
@@ -459,7 +463,79 @@ def _mixer(c: ModuleType, config: dict) -> Stepper:
     return step
 
 
-#: The vector families the C build replays, by file stem (``tick`` needs the commander).
+def command_q16(twin: ModuleType, commander: Any, text: str) -> int:
+    """Call a commander command on the C commander (a ``cq_commander_t *``) the way the
+    vectors' ``commands`` write it (``arm()``, ``takeoff(2.0)``, ``goto(5.0, 0.0, -2.0)``):
+    its SI arguments become the Q16 values the Python SI method passes on (metres and m/s
+    through whole millimetres, radians through whole centidegrees); returns the Result."""
+    import ast
+
+    call = ast.parse(text, mode="eval").body
+    if not isinstance(call, ast.Call) or not isinstance(call.func, ast.Name):
+        raise ValueError(f"not a commander call: {text!r}")
+    name = call.func.id
+    args = [ast.literal_eval(a) for a in call.args]
+    lib, m = twin.lib, cmd._metres
+
+    def opt(i: int, conv: Callable[[Any], int]) -> tuple[bool, int]:
+        return (False, 0) if len(args) <= i or args[i] is None else (True, conv(args[i]))
+
+    if name in ("arm", "disarm", "land", "abort") and not args:
+        return int(getattr(lib, f"cq_commander_{name}")(commander))
+    if name == "takeoff" and len(args) <= 1:
+        return int(lib.cq_commander_takeoff_q16(commander, *opt(0, m)))
+    if name == "goto" and 3 <= len(args) <= 5:
+        return int(
+            lib.cq_commander_goto_q16(
+                commander, m(args[0]), m(args[1]), m(args[2]), *opt(3, cmd._radians),
+                *opt(4, m),
+            )
+        )  # fmt: skip
+    raise ValueError(f"no C replay for the command {text!r}")
+
+
+def new_firmware(twin: ModuleType, fw: Any) -> Any:
+    """A ``cq_firmware_t *`` initialised from a Python Firmware's set-up (:func:`config_of`)."""
+    c = twin.ffi.new("cq_firmware_t *")
+    if twin.lib.cq_firmware_init(c, config_of(twin, fw)) != 0:
+        raise ValueError("the C firmware refuses this configuration")
+    return c
+
+
+def _tick(c: ModuleType, config: dict) -> Stepper:
+    from firmware_ref.firmware import Firmware
+    from firmware_ref.params import Params
+
+    ffi, lib = c.ffi, c.lib
+    fw = new_firmware(c, Firmware(Params(config["params"])))
+    commands = {int(k): v for k, v in config.get("commands", {}).items()}
+    m = ffi.new("cq_sensors_t *")
+    m.az = -fw.gravity
+    m.mag = [1 << 16, 0, 0]
+    m.link_rx_us = cmd.LINK_NEVER
+    out = ffi.new("cq_fc_command_t *")
+    k = 0
+
+    def step(row: list) -> list:
+        nonlocal k
+        if k in commands:
+            command_q16(c, ffi.addressof(fw, "commander"), commands[k])
+        m.p, m.q, m.r, m.ax, m.ay, m.az, mag, baro, gnss, m.battery_v, m.link_rx_us = row
+        if mag is not None:
+            m.mag, m.mag_new = mag, True
+        if baro is not None:
+            m.baro_z, m.baro_new = baro, True
+        if gnss is not None:
+            m.gnss_n, m.gnss_e, m.gnss_d, m.gnss_vn, m.gnss_ve, m.gnss_vd, m.gnss_ok = gnss
+            m.gnss_new = True
+        lib.cq_firmware_tick(fw, k * 1000, m, out)
+        k += 1
+        return [out.armed, out.mode, out.throttle, out.roll, out.pitch, out.yaw]
+
+    return step
+
+
+#: The vector families the C build replays, by file stem.
 FAMILIES: dict[str, Callable[[ModuleType, dict], Stepper]] = {
     "fixed": _fixed,
     "pid": _pid,
@@ -470,6 +546,7 @@ FAMILIES: dict[str, Callable[[ModuleType, dict], Stepper]] = {
     "lowpass": _lowpass,
     "madgwick": _madgwick,
     "mixer": _mixer,
+    "tick": _tick,
 }
 
 
@@ -509,10 +586,12 @@ def replay_dir(
 def _tick_part_fields(obj: Any) -> tuple[str, dict[str, Any]] | None:
     """:func:`config_fields` of an ImpactMonitor or a Scheduler (its five stage groups, in
     ``Firmware``'s order), None for another object."""
-    from firmware_ref.firmware import STAGE_GROUPS
+    from firmware_ref.firmware import STAGE_GROUPS, Firmware
     from firmware_ref.impact import ImpactMonitor
     from firmware_ref.scheduler import Scheduler
 
+    if isinstance(obj, Firmware):
+        return "cq_firmware_config_t", _firmware_fields(obj)
     if isinstance(obj, ImpactMonitor):
         return "cq_impact_config_t", _attrs(obj, ("_limit2", "_hold_us", "_reconverge_us"))
     if isinstance(obj, Scheduler):
@@ -547,4 +626,26 @@ def _commander_fields(c: cmd.Commander) -> dict[str, Any]:
         "batt_source": int(c._batt_source),
         "n_missions": len(missions),
         "missions": [{"count": len(wps), "wps": [list(wp) for wp in wps]} for wps in missions],
+    }
+
+
+def _firmware_fields(fw: Any) -> dict[str, Any]:
+    """A Firmware's stages' configs (both attitude estimators' from its parameters: the C
+    tick runs the one ``est.attitude_filter`` selects)."""
+    p, dt = fw.params, fw.scheduler.dt_us("attitude")
+    kind = p["est.attitude_filter"]
+    if kind not in (0, 1):
+        raise ValueError(f"parameter est.attitude_filter: unknown estimator {kind!r}")
+    return {
+        "sched": config_fields(fw.scheduler)[1],
+        "gravity": fw._gravity,
+        "attitude_filter": kind,
+        "comp": config_fields(est.ComplementaryAHRS(p, dt))[1],
+        "madgwick": config_fields(est.MadgwickAHRS(p, dt))[1],
+        "impact": config_fields(fw.impact)[1],
+        "altitude": config_fields(fw.altitude)[1],
+        "horizontal": config_fields(fw.horizontal)[1],
+        "commander": config_fields(fw.commander)[1],
+        "alt_ctl": config_fields(fw.alt_ctrl)[1],
+        "pos_ctl": config_fields(fw.pos_ctrl)[1],
     }

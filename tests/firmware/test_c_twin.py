@@ -1,7 +1,7 @@
 """The C twin of the flight logic (firmware_ref/c): bit-exact against the Python reference.
 
 The golden vectors of ``corequad-sim vectors`` are written and replayed through the cffi
-build, every family but ``tick`` (it needs the commander, not ported yet); then the C and
+build, every family (``tick`` too: the whole 1 kHz tick of ``firmware.c``); then the C and
 Python implementations are compared directly on random and extreme inputs (hypothesis for
 the mixer and the fixed-point core), and the sources are compiled for a 32-bit target,
 freestanding, and without a float unit where the reference has no float.
@@ -52,8 +52,8 @@ def vectors(tmp_path_factory):
 # -- the golden vectors ---------------------------------------------------------------------
 
 
-def test_every_family_but_the_tick_is_replayed():
-    assert set(ctwin.FAMILIES) == set(ALGORITHMS) - {"tick"}
+def test_every_family_is_replayed_the_tick_too():
+    assert set(ctwin.FAMILIES) == set(ALGORITHMS)
 
 
 @pytest.mark.parametrize("family", sorted(ctwin.FAMILIES))
@@ -75,8 +75,16 @@ def test_a_differing_row_is_named_with_its_output_and_both_values(c_twin, vector
     data["config"]["beta"] = struct.pack(">f", 0.5).hex()  # a wrong constant shows at once
     m = ctwin.replay("madgwick", data, c_twin)
     assert (m.row, m.output) == (0, "q0")
-    with pytest.raises(ValueError, match="tick"):
-        ctwin.replay("tick", data, c_twin)
+    with pytest.raises(ValueError, match="no C replay for vector family 'flight'"):
+        ctwin.replay("flight", data, c_twin)
+    data = json.loads((vectors / "tick.json").read_text())
+    data["steps"][6000]["out"][2] += 1  # the throttle in the GOTO
+    m = ctwin.replay("tick", data, c_twin)
+    assert (m.row, m.output, m.got) == (6000, "throttle", m.expected - 1)
+    data["steps"][6000]["out"][2] -= 1
+    data["config"]["commands"]["5000"] = "goto(5.0, 1.0, -2.0)"  # another command: seen
+    m = ctwin.replay("tick", data, c_twin)
+    assert m is not None and m.row > 5000 and m.output in ("roll", "pitch")
 
 
 def test_replay_dir_covers_a_vectors_directory(c_twin, vectors):
