@@ -28,7 +28,10 @@ DEPENDS_ON: dict[str, frozenset[str]] = {
     "links": frozenset({"devices", "world"}),
     "logs": frozenset({"world"}),
     "fc": frozenset({"devices", "links", "world"}),
-    "runs": frozenset({"fc", "devices", "links", "logs", "world"}),
-    "studies": frozenset({"runs", "fc", "devices", "links", "logs", "world"}),
-    "cli": frozenset({"studies", "runs", "fc", "devices", "links", "logs", "world"}),
+    # the C twin (build, configs, the C firmware) needs only firmware_ref: the SIL's
+    # --firmware c (runs) and the vector studies both use it
+    "twin": frozenset(),
+    "runs": frozenset({"fc", "devices", "links", "logs", "world", "twin"}),
+    "studies": frozenset({"runs", "fc", "devices", "links", "logs", "world", "twin"}),
+    "cli": frozenset({"studies", "runs", "fc", "devices", "links", "logs", "world", "twin"}),
 }

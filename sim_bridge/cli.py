@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
         "256 LSB/g, no battery sensor)",
     )  # fmt: skip
     sil.add_argument(
+        "--firmware", choices=("python", "c"), default="python",
+        help="the flight logic's tick: python (firmware_ref, default) or c (its C twin, "
+        "firmware_ref/c, built with cffi as build-c does; the drivers, FC link and radio stay "
+        "Python); the same run gives the same firmware_digest in both",
+    )  # fmt: skip
+    sil.add_argument(
         "--fc-pty", action="store_true",
         help="put the virtual F411 behind a real pseudo-terminal (its path is printed); the "
         "firmware opens it by path through pyserial",
@@ -838,6 +844,7 @@ def _sil(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         fc_pty=args.fc_pty,
         fc_variant=args.fc_variant or "4.5",
+        firmware=args.firmware,
         sitl_host=args.sitl_host or "127.0.0.1",
         announce=lambda line: print(line, file=sys.stderr, flush=True),
     )

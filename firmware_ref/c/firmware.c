@@ -26,6 +26,7 @@ int cq_firmware_init(cq_firmware_t *fw, const cq_firmware_config_t *cfg) {
     cq_comp_ahrs_init(&fw->comp, &cfg->comp);
     cq_madgwick_ahrs_init(&fw->madgwick, &cfg->madgwick);
     fw->external_attitude = false;
+    fw->fc_gate = fw->fc_armed = false;
     fw->roll = fw->pitch = fw->yaw = 0;
     cq_tilt(0, 0, fw->tilt);
     cq_impact_init(&fw->impact, &cfg->impact);
@@ -131,7 +132,7 @@ void cq_firmware_control(cq_firmware_t *fw) {
     const cq_cmd_setpoint_t *sp = &fw->commander.sp;
     const cq_cmd_state_t *st = &fw->state;
     int32_t out[2];
-    if (sp->motors_cut || !sp->motors_armed) {
+    if (sp->motors_cut || !sp->motors_armed || (fw->fc_gate && !fw->fc_armed)) {
         cq_altitude_ctl_reset(&fw->alt_ctl);
         cq_position_ctl_reset(&fw->pos_ctl);
         fw->throttle = fw->roll_sp = fw->pitch_sp = 0;

@@ -9,7 +9,8 @@
  * altitude and position controllers (control), the command (link). The attitude estimator
  * is the configured one (est.attitude_filter: 0 complementary, 1 Madgwick); with
  * external_attitude set, the estimator is skipped and the caller's roll, pitch, yaw and tilt
- * (an FC link's attitude) are used instead, the impact sample still taken.
+ * (an FC link's attitude) are used instead, the impact sample still taken; with fc_gate set,
+ * the controllers also wait for the caller's fc_armed (the FC link reports it armed).
  *
  * The commander's commands (arm, takeoff_q16, goto_q16, ...) are called on fw->commander
  * between ticks, as the radio and the scripts do. Set-up stays in Python: the config
@@ -78,6 +79,8 @@ typedef struct {
     bool external_attitude;          /* roll, pitch, yaw, tilt come from the caller */
     int32_t roll, pitch, yaw;        /* the attitude estimate */
     int32_t tilt[4];                 /* its (sin roll, cos roll, sin pitch, cos pitch) */
+    bool fc_gate;  /* an FC link flies the command: control waits for fc_armed */
+    bool fc_armed; /* the FC reports armed (the caller sets it each tick) */
     cq_impact_t impact;
     cq_altitude_filter_t altitude;
     cq_horizontal_filter_t horizontal;

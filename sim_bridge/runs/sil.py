@@ -97,6 +97,9 @@ SERIES = (
 )  # fmt: skip
 
 
+FIRMWARES = ("python", "c")  # --firmware: the reference, or its C twin (firmware_ref/c)
+
+
 @dataclass
 class SilConfig:
     """What to run. ``overrides``: firmware parameters by their ``params.py`` names,
@@ -119,6 +122,7 @@ class SilConfig:
     realtime: bool = False  # pace the ticks against the wall clock (sim_bridge.runs.pacing)
     fc_pty: bool = False  # the virtual F411 behind a pseudo-terminal (its path announced)
     fc_variant: str = "4.5"  # the virtual F411's firmware and sensors (virtual_f411.BUILDS)
+    firmware: str = "python"  # the tick: python (firmware_ref) or c (its C twin, cffi)
     sitl_host: str = "127.0.0.1"  # --fc betaflight-sitl
     sitl_ports: dict[str, Any] = field(default_factory=dict)  # BetaflightSitl's options (ports)
     announce: Any = None  # called with a line for the operator (the pty's path), or None
@@ -131,6 +135,7 @@ class SilConfig:
             "noise_scale": self.noise_scale, "overrides": dict(self.overrides),
             "contact_set": self.contact_set, "contact_variant": self.contact_variant,
             "faults": list(self.faults), "fc_variant": self.fc_variant,
+            **({} if self.firmware == "python" else {"firmware": self.firmware}),
         }  # fmt: skip
 
 
@@ -333,7 +338,14 @@ def run(config: SilConfig) -> SilResult:
 
 def _fly(config, scenario, params, plant, world, clock, fc, fc_uart, sensors, rig, hal, log,
          faults):  # fmt: skip
-    fw = Firmware(params, hal=hal, fc=fc_uart, fc_protocol=fc.protocol)
+    if config.firmware not in FIRMWARES:
+        raise ValueError(f"firmware {config.firmware!r}: choose {' or '.join(FIRMWARES)}")
+    fw_cls: Any = Firmware
+    if config.firmware == "c":
+        from sim_bridge.twin.cfirmware import CFirmware  # cffi and a compiler: only for c
+
+        fw_cls = CFirmware
+    fw = fw_cls(params, hal=hal, fc=fc_uart, fc_protocol=fc.protocol)
     inline = fc.uart is None
     commands = sorted(scenario.commands, key=lambda c: c[0])
     ticks = round(scenario.duration_s * 1e6 / TICK_US)

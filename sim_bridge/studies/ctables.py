@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from firmware_ref.drivers import ms5611
-from sim_bridge.studies.ctwin import C_DIR
+from sim_bridge.twin.ctwin import C_DIR
 
 __all__ = ["TABLES", "c_array", "ms5611_table_header", "write_tables"]
 
