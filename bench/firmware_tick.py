@@ -16,7 +16,12 @@ p99 and worst tick in the thread's CPU time (and when, in which rate groups), ag
 bare fixed-point tick. The HAL calls inside the tick are the simulated chips' and air's:
 their cost is in the figures too.
 
-    python bench/firmware_tick.py [--seconds 10] [--byte-seconds 21]
+The C twin (``firmware_ref/c/firmware.c``) runs the same input through its cffi binding,
+timed the same way (the call alone); and the SIL's hover (``corequad-sim sil hover``
+in-process) runs with ``--firmware python`` and ``--firmware c`` in interleaved rounds:
+the tick of each, in the thread's CPU time, and whether their digests agree.
+
+    python bench/firmware_tick.py [--seconds 10] [--byte-seconds 21] [--sil-seconds 10]
 """
 
 from __future__ import annotations
@@ -236,6 +241,69 @@ def run_float(params: Params, script: list[dict]) -> list[int]:
     return times
 
 
+def run_c(params: Params, script: list[dict]) -> list[int]:
+    """The C twin's tick (firmware_ref/c/firmware.c) through the cffi binding, on the same
+    Q16 inputs; only the call is timed, as ``fw.tick`` is for the Python versions."""
+    from sim_bridge.twin import ctwin
+    from sim_bridge.twin.cfirmware import CCommander
+
+    twin = ctwin.build()
+    ffi, lib = twin.ffi, twin.lib
+    fw = ctwin.new_firmware(twin, Firmware(params))
+    commander = CCommander(twin, fw)
+    m, out = ffi.new("cq_sensors_t *"), ffi.new("cq_fc_command_t *")
+    m.az, m.mag, m.battery_v, m.gnss_ok = -Q(params["vehicle.gravity"]), [Q(1.0), 0, 0], Q(8.0), 1
+    commander.arm()
+    commander.takeoff(2.0)
+    tick = lib.cq_firmware_tick
+    times = []
+    clock = time.perf_counter_ns
+    for k, step in enumerate(script):
+        now = k * 1000
+        m.link_rx_us = now
+        m.p, m.q, m.r, m.ax, m.ay, m.az = (Q(v) for v in step["imu"])
+        if "mag" in step:
+            m.mag, m.mag_new = [Q(v) for v in step["mag"]], True
+        if "baro" in step:
+            m.baro_z, m.baro_new = Q(step["baro"]), True
+        if "gnss" in step:
+            m.gnss_n, m.gnss_e, m.gnss_d, m.gnss_vn, m.gnss_ve = (Q(v) for v in step["gnss"])
+            m.gnss_new = True
+        if k == 6000:
+            commander.goto(10.0, 0.0, -2.0)
+        t0 = clock()
+        tick(fw, now, m, out)
+        times.append(clock() - t0)
+    return times
+
+
+def run_sil_hover(firmware: str, seconds: float) -> tuple[list[int], str]:
+    """``corequad-sim sil hover`` in-process (chips, the virtual F411 over MSP) with
+    ``--firmware python`` or ``c``: every firmware tick's thread CPU ns, and the digest."""
+    from sim_bridge.runs import sil
+    from sim_bridge.twin.cfirmware import CFirmware
+
+    cls = CFirmware if firmware == "c" else Firmware
+    times: list[int] = []
+    clock = time.thread_time_ns
+    real = cls.tick
+
+    def timed(self, now):
+        t0 = clock()
+        out = real(self, now)
+        times.append(clock() - t0)
+        return out
+
+    cls.tick = timed  # type: ignore[method-assign]
+    try:
+        config = sil.SilConfig(scenario="hover", duration_s=seconds, sensors="chips",
+                               fc="virtual", firmware=firmware)  # fmt: skip
+        result = sil.run(config)
+    finally:
+        cls.tick = real  # type: ignore[method-assign]
+    return times, result.metrics["firmware_digest"]
+
+
 def summary(times: list[int]) -> tuple[float, float]:
     ordered = sorted(times)
     return sum(times) / len(times) / 1000, ordered[int(0.99 * len(ordered))] / 1000
@@ -278,6 +346,13 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="alternating rounds; best kept")
     ap.add_argument("--byte-seconds", type=float, default=21.0,
                     help="simulated seconds of the byte-level flight (default 21)")  # fmt: skip
+    ap.add_argument(
+        "--sil-seconds",
+        type=float,
+        default=10.0,
+        help="simulated seconds of the SIL hover per firmware (default 10)",
+    )
+    ap.add_argument("--sil-repeat", type=int, default=3, help="SIL rounds (default 3)")
     args = ap.parse_args()
     params = Params()
     script = sensor_script(args.seconds)
@@ -285,7 +360,7 @@ def main() -> None:
     # Rounds alternate the two versions, so a slow spell of this shared machine hits both;
     # each keeps its best round.
     for _ in range(args.repeat):
-        for name, run in (("fixed", run_fixed), ("float64", run_float)):
+        for name, run in (("fixed", run_fixed), ("float64", run_float), ("c", run_c)):
             gc.collect()
             gc.disable()
             try:
@@ -304,6 +379,9 @@ def main() -> None:
     print(f"fixed point: mean {fm:6.2f} µs  p99 {fp:6.2f} µs  worst {fw_:7.2f} µs  "
           f"({fm / 10:.2f} % of real time)")  # fmt: skip
     print(f"float64:     mean {dm:6.2f} µs  p99 {dp:6.2f} µs  worst {dw:7.2f} µs")
+    cm, cp, cw = results["c"]
+    print(f"C twin:      mean {cm:6.2f} µs  p99 {cp:6.2f} µs  worst {cw:7.2f} µs  "
+          f"(through cffi; fixed/C {fm / cm:.1f}x)")  # fmt: skip
     print(
         f"ratio fixed/float: mean {fm / dm:.2f}x  p99 {fp / dp:.2f}x  (target <= 2x; mean "
         f"< 15 µs: {'ok' if fm < 15 and fm / dm <= 2 else 'MISSED'})"
@@ -325,6 +403,29 @@ def main() -> None:
     print("  the five worst: " + ", ".join(
         f"{times[k] / 1000:.1f} µs at {k / 1000:.3f} s ({groups[k]})" for k in ranked))  # fmt: skip
     print(f"ratio byte-level/bare fixed: mean {bm / fm:.2f}x  p99 {bp / fp:.2f}x")
+    # the SIL's hover (chips, virtual F411, MSP) with the Python tick and the C tick,
+    # interleaved rounds, each keeping its best
+    sil_best: dict[str, tuple[float, float, float]] = {}
+    digests: dict[str, str] = {}
+    for _ in range(args.sil_repeat):
+        for fw_name in ("python", "c"):
+            gc.collect()
+            gc.disable()
+            try:
+                times, digests[fw_name] = run_sil_hover(fw_name, args.sil_seconds)
+            finally:
+                gc.enable()
+            mean, p99 = summary(times)
+            if fw_name not in sil_best or mean < sil_best[fw_name][0]:
+                sil_best[fw_name] = (mean, p99, max(times) / 1000)
+    same = "equal" if digests["python"] == digests["c"] else "DIFFER"
+    print(f"SIL hover, {args.sil_seconds:g} s (chips, virtual F411 over MSP; CPU time, best of "
+          f"{args.sil_repeat}, firmware_digest {same}):")  # fmt: skip
+    for fw_name in ("python", "c"):
+        mean, p99, worst = sil_best[fw_name]
+        print(f"  --firmware {fw_name:6} mean {mean:6.2f} µs  p99 {p99:6.2f} µs  "
+              f"worst {worst:7.2f} µs")  # fmt: skip
+    print(f"  ratio python/c: mean {sil_best['python'][0] / sil_best['c'][0]:.2f}x")
 
 
 if __name__ == "__main__":
