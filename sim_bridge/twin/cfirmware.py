@@ -26,12 +26,6 @@ from sim_bridge.twin import ctwin
 
 __all__ = ["CCommander", "CFirmware"]
 
-_SENSOR_FIELDS = (
-    "p", "q", "r", "ax", "ay", "az", "acc_contact", "mag_new", "baro_z", "baro_new",
-    "gnss_n", "gnss_e", "gnss_d", "gnss_vn", "gnss_ve", "gnss_vd", "gnss_ok", "gnss_new",
-    "battery_v", "link_rx_us",
-)  # fmt: skip
-
 
 def _opt(x: int | None) -> tuple[bool, int]:
     return (False, 0) if x is None else (True, x)
@@ -196,38 +190,58 @@ class CFirmware:
     def tick(self, now_us: int) -> FcCommand:
         """One tick: the radio and the drivers and FC link in Python, the rest in C."""
         py, s, m, c, fc = self._py, self.scheduler, self.sensors, self._c, self.fc_link
-        fast, attitude, _control, link, slow = py._due[s.ticks % s.cycle]
+        fast, attitude, control, link, slow = py._due[s.ticks % s.cycle]
         if fast:
             if self.radio is not None:
                 self.radio.update(now_us, self)
             if self.drivers is not None or fc is not None:
                 py.acquire(now_us)
-        if fc is not None:  # the FC's roll and pitch, the compass's yaw, as they are now
+        if fc is not None:
             att = fc.attitude
-            if attitude:
+            if attitude:  # the compass's yaw (the FC's roll and pitch came with acquire)
                 att.update(m.p, m.q, m.r, m.ax, m.ay, m.az, m.mag if m.mag_new else None)
-            c.roll, c.pitch, c.yaw, c.tilt = att.roll, att.pitch, att.yaw, list(att.tilt)
-        health = m.health
+            if control:  # the C tick reads the attitude in its position estimate
+                c.roll, c.pitch, c.yaw, c.tilt = att.roll, att.pitch, att.yaw, list(att.tilt)
+            c.fc_armed = bool(fc.armed)
+        # Only what the C tick reads on this tick crosses the binding: the IMU every tick,
+        # a slow sensor's sample with its flag, the rest on the groups that read it.
+        cm = self._m
+        cm.p, cm.q, cm.r, cm.ax, cm.ay, cm.az = m.p, m.q, m.r, m.ax, m.ay, m.az
+        mag_new, baro_new, gnss_new = m.mag_new, m.baro_new, m.gnss_new
+        if mag_new:
+            cm.mag, cm.mag_new = list(m.mag), True
+        if baro_new:
+            cm.baro_z, cm.baro_new = m.baro_z, True
+        if gnss_new:
+            cm.gnss_n, cm.gnss_e, cm.gnss_d = m.gnss_n, m.gnss_e, m.gnss_d
+            cm.gnss_vn, cm.gnss_ve, cm.gnss_vd = m.gnss_vn, m.gnss_ve, m.gnss_vd
+            cm.gnss_new = True
+        if control:
+            cm.acc_contact = m.acc_contact
+        if slow or gnss_new:
+            cm.gnss_ok = m.gnss_ok
         if slow:
+            health = m.health
             if self.drivers is not None:
                 health = (health & ~SensorDrivers.FAULT_BITS) | self.drivers.faults()
             if fc is not None:
                 health = (health & ~FC_FAULT_BITS) | fc.faults(now_us)
-        if fc is not None:
-            c.fc_armed = bool(fc.armed)
-        cm = self._m
-        for name in _SENSOR_FIELDS:
-            setattr(cm, name, getattr(m, name))
-        cm.mag = list(m.mag)
-        cm.health = health
+            cm.health, cm.battery_v, cm.link_rx_us = health, m.battery_v, m.link_rx_us
         out = self._out
         self._twin.lib.cq_firmware_tick(c, now_us, cm, out)
-        m.mag_new, m.baro_new, m.gnss_new = cm.mag_new, cm.baro_new, cm.gnss_new
-        m.acc_contact = cm.acc_contact
+        if mag_new and not cm.mag_new:  # the C tick used the sample: cleared
+            m.mag_new = False
+        if baro_new and not cm.baro_new:
+            m.baro_new = False
+        if gnss_new and not cm.gnss_new:
+            m.gnss_new = False
+        if control and m.acc_contact and not cm.acc_contact:
+            m.acc_contact = False
         k = self.command
-        k.armed, k.mode, k.throttle = out.armed, out.mode, out.throttle
-        k.roll, k.pitch, k.yaw = out.roll, out.pitch, out.yaw
-        if link and fc is not None:
-            fc.send(now_us, k)
+        if link:
+            k.armed, k.mode, k.throttle = out.armed, out.mode, out.throttle
+            k.roll, k.pitch, k.yaw = out.roll, out.pitch, out.yaw
+            if fc is not None:
+                fc.send(now_us, k)
         s.ticks += 1
         return k
