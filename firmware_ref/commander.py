@@ -193,6 +193,8 @@ __all__ = [
     "Result",
     "Setpoint",
     "State",
+    "si_angle",
+    "si_length",
 ]
 
 
@@ -407,15 +409,17 @@ class Setpoint:
 _BAD = -(1 << 40)  # an SI argument that is not a finite number (outside every Q16 range)
 
 
-def _metres(x: Any) -> int:
+def si_length(x: Any) -> int:
     """An SI length or speed as Q16 through whole millimetres (the radio's unit), so a
-    script's command and a ground station's give the same value; _BAD if not a number."""
+    script's command and a ground station's give the same value; for anything but a
+    finite number a value outside every Q16 range, which every command refuses."""
     mm = units.si_to_mm(x)
     return _BAD if mm is None else units.mm_to_q16(mm)
 
 
-def _radians(x: Any) -> int:
-    """An SI angle as Q16 through whole centidegrees (the radio's unit); _BAD if not one."""
+def si_angle(x: Any) -> int:
+    """An SI angle as Q16 through whole centidegrees (the radio's unit); out of range as
+    :func:`si_length` for anything but a finite number."""
     cdeg = units.si_to_cdeg(x)
     return _BAD if cdeg is None else units.cdeg_to_q16(cdeg)
 
@@ -683,7 +687,7 @@ class Commander:
 
     def takeoff(self, alt: float | None = None) -> Result:
         """Climb to ``alt`` metres above home (default ``cmd.takeoff_alt``), then HOLD."""
-        return self.takeoff_q16(None if alt is None else _metres(alt))
+        return self.takeoff_q16(None if alt is None else si_length(alt))
 
     def takeoff_q16(self, alt: int | None = None) -> Result:
         """:meth:`takeoff` with ``alt`` in Q16 metres (the radio's path: integer only)."""
@@ -750,9 +754,9 @@ class Commander:
         ``speed`` m/s horizontally (default ``cmd.mission_speed``), heading ``yaw`` rad
         (default: keep)."""
         return self.goto_q16(
-            _metres(n), _metres(e), _metres(d),
-            None if yaw is None else _radians(yaw),
-            None if speed is None else _metres(speed),
+            si_length(n), si_length(e), si_length(d),
+            None if yaw is None else si_angle(yaw),
+            None if speed is None else si_length(speed),
         )  # fmt: skip
 
     def goto_q16(
@@ -819,10 +823,10 @@ class Commander:
         none clears it) for :meth:`start_uploaded`, flown at ``speed`` m/s (default
         ``cmd.mission_speed``) and ending in HOLD, or LANDING at the last one if ``land``."""
         try:
-            wps = [tuple(_metres(c) for c in wp) for wp in mission]
+            wps = [tuple(si_length(c) for c in wp) for wp in mission]
         except TypeError:
             wps = None  # type: ignore[assignment]
-        return self.upload_mission_q16(wps, None if speed is None else _metres(speed), land)
+        return self.upload_mission_q16(wps, None if speed is None else si_length(speed), land)
 
     def upload_mission_q16(
         self,
@@ -973,7 +977,7 @@ class Commander:
         if not 1 <= count <= MAX_WAYPOINTS:
             return None
         try:
-            return self._checked([tuple(_metres(c) for c in wp) for wp in mission])
+            return self._checked([tuple(si_length(c) for c in wp) for wp in mission])
         except TypeError:
             return None
 

@@ -82,6 +82,7 @@ __all__ = [
     "sincos",
     "sqrt",
     "sub",
+    "tdiv",
     "to_float",
     "wrap_pi",
 ]
@@ -163,6 +164,13 @@ def muldiv(a: int, b: int, c: int) -> int:
     if (p < 0) != (c < 0):
         q = -q
     return INT32_MAX if q > INT32_MAX else INT32_MIN if q < INT32_MIN else q
+
+
+def tdiv(a: int, b: int) -> int:
+    """a / b truncated toward zero, not saturated: C's ``/`` on int64_t operands (b ≠ 0),
+    for the int64 intermediates of set-up and unit arithmetic."""
+    q = abs(a) // abs(b)
+    return -q if (a < 0) != (b < 0) else q
 
 
 def shr(a: int, n: int) -> int:

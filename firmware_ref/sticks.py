@@ -65,20 +65,13 @@ def _m(a: int, b: int) -> int:
 
 
 def _d(a: int, b: int) -> int:
-    """a / b in Q16, truncated toward zero (int64 in C; b > 0 here)."""
-    q = (abs(a) << 16) // b
-    return -q if a < 0 else q
-
-
-def _trunc(value: int, divisor: int) -> int:
-    """value / divisor, truncated toward zero (as C divides)."""
-    q = abs(value) // divisor
-    return -q if value < 0 else q
+    """a / b in Q16, truncated toward zero, not saturated (int64 in C)."""
+    return fx.tdiv(a << 16, b)
 
 
 def _pct(value: int) -> int:
     """value / 100, truncated toward zero (a CLI setting in percent applied to Q16)."""
-    return _trunc(value, 100)
+    return fx.tdiv(value, 100)
 
 
 def _clamp(v: int, lo: int, hi: int) -> int:

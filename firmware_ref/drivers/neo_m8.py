@@ -227,12 +227,6 @@ class Home(NamedTuple):
     k_east: int
 
 
-def _trunc_div(a: int, b: int) -> int:
-    """a / b truncated toward zero, as C divides."""
-    q = abs(a) // abs(b)
-    return q if (a < 0) == (b < 0) else -q
-
-
 def fix_from_nav_pvt(msg: Any) -> GnssFix:
     """The fix in a decoded NAV-PVT (a ``protocol.ubx`` message with its 92-byte payload).
 
@@ -245,7 +239,7 @@ def fix_from_nav_pvt(msg: Any) -> GnssFix:
     utc = None
     if valid & 0x02:  # validTime; nano may be negative (the second not yet rounded up)
         hms = (f["hour"] * 60 + f["min"]) * 60 + f["sec"]
-        utc = (hms * 1_000_000 + _trunc_div(f["nano"], 1000)) % _DAY_US
+        utc = (hms * 1_000_000 + fx.tdiv(f["nano"], 1000)) % _DAY_US
     date = (f["year"], f["month"], f["day"]) if valid & 0x01 else None
     return GnssFix(
         "ubx",

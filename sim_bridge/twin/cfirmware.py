@@ -62,7 +62,7 @@ class CCommander:
         return self._r(self._lib.cq_commander_takeoff_q16(self._c, *_opt(alt)))
 
     def takeoff(self, alt: float | None = None) -> Result:
-        return self.takeoff_q16(None if alt is None else cmd._metres(alt))
+        return self.takeoff_q16(None if alt is None else cmd.si_length(alt))
 
     def goto_q16(
         self, n: int, e: int, d: int, yaw: int | None = None, speed: int | None = None
@@ -72,9 +72,9 @@ class CCommander:
 
     def goto(self, n: float, e: float, d: float, yaw: float | None = None,
              speed: float | None = None) -> Result:  # fmt: skip
-        m = cmd._metres
+        m = cmd.si_length
         return self.goto_q16(
-            m(n), m(e), m(d), None if yaw is None else cmd._radians(yaw),
+            m(n), m(e), m(d), None if yaw is None else cmd.si_angle(yaw),
             None if speed is None else m(speed),
         )  # fmt: skip
 
@@ -83,7 +83,7 @@ class CCommander:
             names = list(cmd._MISSIONS_Q16)
             index = names.index(mission) if mission in names else -1
             return self._r(self._lib.cq_commander_start_mission_named(self._c, index))
-        wps = [tuple(cmd._metres(x) for x in wp) for wp in mission]
+        wps = [tuple(cmd.si_length(x) for x in wp) for wp in mission]
         arr = self._twin.ffi.new("cq_cmd_wp_t[]", [list(wp) for wp in wps] or 1)
         return self._r(self._lib.cq_commander_start_mission_q16(self._c, arr, len(wps)))
 
@@ -99,8 +99,8 @@ class CCommander:
 
     def upload_mission(self, mission: Sequence[Sequence[float]], speed: float | None = None,
                        land: bool = False) -> Result:  # fmt: skip
-        wps = [tuple(cmd._metres(x) for x in wp) for wp in mission]
-        return self.upload_mission_q16(wps, None if speed is None else cmd._metres(speed), land)
+        wps = [tuple(cmd.si_length(x) for x in wp) for wp in mission]
+        return self.upload_mission_q16(wps, None if speed is None else cmd.si_length(speed), land)
 
     def start_uploaded(self, first: int = cmd.MISSION_RESUME) -> Result:
         return self._r(self._lib.cq_commander_start_uploaded(self._c, first))

@@ -475,7 +475,7 @@ def command_q16(twin: ModuleType, commander: Any, text: str) -> int:
         raise ValueError(f"not a commander call: {text!r}")
     name = call.func.id
     args = [ast.literal_eval(a) for a in call.args]
-    lib, m = twin.lib, cmd._metres
+    lib, m = twin.lib, cmd.si_length
 
     def opt(i: int, conv: Callable[[Any], int]) -> tuple[bool, int]:
         return (False, 0) if len(args) <= i or args[i] is None else (True, conv(args[i]))
@@ -487,7 +487,7 @@ def command_q16(twin: ModuleType, commander: Any, text: str) -> int:
     if name == "goto" and 3 <= len(args) <= 5:
         return int(
             lib.cq_commander_goto_q16(
-                commander, m(args[0]), m(args[1]), m(args[2]), *opt(3, cmd._radians),
+                commander, m(args[0]), m(args[1]), m(args[2]), *opt(3, cmd.si_angle),
                 *opt(4, m),
             )
         )  # fmt: skip

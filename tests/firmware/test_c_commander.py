@@ -119,7 +119,7 @@ def _coord(x) -> int:
     """A start_mission coordinate as the Python method takes it (metres through mm to Q16);
     one that is not a number (commander._BAD, beyond int32) as INT32_MIN, which is outside
     every geofence as _BAD is: the same INVALID_ARGUMENT."""
-    q = cmd._metres(x)
+    q = cmd.si_length(x)
     return q if fx.INT32_MIN <= q <= fx.INT32_MAX else fx.INT32_MIN
 
 
@@ -321,7 +321,7 @@ def bring(w: World, name: str, strict: bool = True) -> World:
     w.tick()
     if name == "ARMED":
         return w
-    ok(w.cmd("takeoff_q16", cmd._metres(2.0)))
+    ok(w.cmd("takeoff_q16", cmd.si_length(2.0)))
     w.tick(5)
     if name == "TAKEOFF":
         return w

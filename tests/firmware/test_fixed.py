@@ -8,6 +8,8 @@ from fractions import Fraction
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from firmware_ref import fixed as fx
 
@@ -300,3 +302,11 @@ def test_float_conversions_bit_exact(libfixed):
     xs += [0.0, -0.0, 1e300, -1e300, float("inf"), float("-inf")]
     assert [x for x in xs if fx.from_float(x) != libfixed.fx_from_float(x)] == []
     assert all(fx.to_float(v) == libfixed.fx_to_float(v) for v in _int32s(random.Random(5), 10_000))
+
+
+@given(st.integers(-(2**63), 2**63 - 1), st.integers(-(2**63), 2**63 - 1).filter(bool))
+def test_tdiv_is_cs_int64_division(a, b):
+    q = fx.tdiv(a, b)
+    assert q == math.trunc(Fraction(a, b))  # C99 6.5.5: truncation toward zero
+    assert abs(a - q * b) < abs(b)  # the remainder, with the dividend's sign
+    assert fx.tdiv(-7, 2) == -3 and fx.tdiv(7, -2) == -3 and fx.tdiv(-7, -2) == 3

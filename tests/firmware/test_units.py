@@ -3,6 +3,7 @@ the commander's SI methods."""
 
 import math
 import struct
+from fractions import Fraction
 
 from hypothesis import given
 from hypothesis import strategies as st
@@ -27,8 +28,7 @@ def test_known_values():
 
 @given(st.integers(-1_000_000, 1_000_000))
 def test_mm_to_q16_is_the_exact_product_truncated(mm):
-    exact = mm * 65536 / 1000
-    assert units.mm_to_q16(mm) == math.trunc(exact) or abs(units.mm_to_q16(mm) - exact) < 1e-6
+    assert units.mm_to_q16(mm) == math.trunc(Fraction(mm * 65536, 1000))
 
 
 @given(st.integers(-50_000, 50_000), st.integers(-50_000, 50_000), st.integers(-12_000, -500))
